@@ -1,0 +1,13 @@
+"""dexsac: Soft Actor-Critic for dexterous valve turning, from pixels, headless."""
+
+from dexsac.envs.rendering import choose_gl_backend as _choose_gl_backend
+
+# MUJOCO_GL is read when mujoco is first imported, so the backend is chosen here,
+# before anything below imports mujoco.
+_choose_gl_backend()
+
+from dexsac.envs import register_envs as _register_envs  # noqa: E402
+
+_register_envs()
+
+__version__ = "0.1.0"
