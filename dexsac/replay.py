@@ -1,0 +1,289 @@
+"""Replay buffer that stores every observation once.
+
+Layout: slot `i` holds one observation (its newest image frame, uint8, channels
+first, and/or its float32 vector) and, when the transition that starts there is
+complete, the action, reward and `terminated` flag taken from it; its next
+observation is slot `i + 1`. An episode of T steps therefore fills T + 1 slots
+(its final observation has no transition of its own), and nothing is stored twice:
+no next_obs array, and with a frame stack of k only the newest 3-channel frame of
+each step. Stacks are rebuilt at sampling time from the frames before, clipped at
+the episode's first frame -- the same stack the env produced, since after a
+reset it repeats the first frame k times.
+
+A transition may be sampled only if it is complete (so never across an episode
+boundary, where slot i + 1 belongs to the next episode) and every frame its
+stack reads is still in the buffer (the circular wrap overwrites the oldest).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from gymnasium import spaces
+
+GIB = 1024**3
+
+
+class BufferTooLargeError(ValueError):
+    """The replay buffer would not fit in the memory this machine has available."""
+
+
+class Batch(NamedTuple):
+    """A sampled minibatch. Pixel obs are dicts of uint8 (B, 3k, H, W) "pixels" and float32 "proprio"."""
+
+    obs: torch.Tensor | dict[str, torch.Tensor]
+    action: torch.Tensor  # (B, A) float32
+    reward: torch.Tensor  # (B,) float32
+    next_obs: torch.Tensor | dict[str, torch.Tensor]
+    not_done: torch.Tensor  # (B,) float32: 1 - terminated; a time-limit truncation still bootstraps
+
+
+def available_memory_bytes() -> int:
+    """MemAvailable from /proc/meminfo, else free physical pages from os.sysconf."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+
+
+class _Layout(NamedTuple):
+    frame_shape: tuple[int, ...] | None  # (C, H, W) of one stored frame, or None without pixels
+    vector_key: str | None  # "proprio", "state" (Box obs) or None
+    vector_shape: tuple[int, ...]
+    action_dim: int
+
+
+def _layout(observation_space: spaces.Space, action_space: spaces.Space, frame_stack: int) -> _Layout:
+    if not isinstance(action_space, spaces.Box):
+        raise ValueError(f"the replay buffer needs Box actions, got {type(action_space).__name__}")
+    action_dim = int(math.prod(action_space.shape))
+    if isinstance(observation_space, spaces.Box):
+        return _Layout(None, "state", tuple(observation_space.shape), action_dim)
+    if not isinstance(observation_space, spaces.Dict):
+        raise ValueError(f"the replay buffer needs Box or Dict observations, got {type(observation_space).__name__}")
+    keys = set(observation_space.spaces)
+    if "pixels" not in keys or keys - {"pixels", "proprio"}:
+        raise ValueError(f"Dict observations must hold 'pixels' and optionally 'proprio', got {sorted(keys)}")
+    pixels = observation_space["pixels"]
+    if pixels.dtype != np.uint8 or len(pixels.shape) != 3:
+        raise ValueError(f"'pixels' must be uint8 H x W x C, got {pixels.dtype} {pixels.shape}")
+    h, w, c = pixels.shape
+    if frame_stack < 1 or c % frame_stack:
+        raise ValueError(f"pixels have {c} channels, which frame_stack={frame_stack} does not divide")
+    frame_shape = (c // frame_stack, h, w)
+    if "proprio" in keys:
+        return _Layout(frame_shape, "proprio", tuple(observation_space["proprio"].shape), action_dim)
+    return _Layout(frame_shape, None, (), action_dim)
+
+
+class ReplayBuffer:
+    """Circular buffer of transitions; see the module docstring for the layout."""
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        capacity: int,
+        frame_stack: int = 1,
+    ):
+        if capacity < 2:
+            raise ValueError(f"replay buffer capacity must be >= 2, got {capacity}")
+        needed = self.estimate_bytes(observation_space, action_space, capacity, frame_stack)
+        available = available_memory_bytes()
+        if needed > available:
+            raise BufferTooLargeError(
+                f"replay buffer needs {needed / GIB:.2f} GiB for capacity {capacity}, "
+                f"only {available / GIB:.2f} GiB available; lower --buffer-size"
+            )
+        self.capacity = int(capacity)
+        self.frame_stack = int(frame_stack)
+        self._layout = _layout(observation_space, action_space, frame_stack)
+        n, lay = self.capacity, self._layout
+        # np.empty only reserves address space: pages are committed as slots are written.
+        self.frames = np.empty((n, *lay.frame_shape), np.uint8) if lay.frame_shape else None
+        self.vectors = np.empty((n, *lay.vector_shape), np.float32) if lay.vector_key else None
+        self.actions = np.empty((n, lay.action_dim), np.float32)
+        self.rewards = np.empty(n, np.float32)
+        self.terminated = np.empty(n, np.bool_)
+        self.has_next = np.zeros(n, np.bool_)  # slot i's transition is complete (its next obs is slot i + 1)
+        self.step_in_episode = np.empty(n, np.int32)  # 0 at an episode's first observation
+        self.pos = 0  # the slot written next
+        self.size = 0  # slots holding data
+        self.num_transitions = 0
+        self._episode_open = False  # the newest slot is an observation that the next `add` continues from
+
+    # ------------------------------------------------------------------ sizing
+
+    @staticmethod
+    def estimate_bytes(
+        observation_space: spaces.Space, action_space: spaces.Space, capacity: int, frame_stack: int = 1
+    ) -> int:
+        """Bytes the arrays take when full: per slot, one frame + vector + action + reward + flags + step."""
+        lay = _layout(observation_space, action_space, frame_stack)
+        per_slot = 4 * lay.action_dim + 4 + 1 + 1 + 4
+        if lay.frame_shape:
+            per_slot += math.prod(lay.frame_shape)
+        if lay.vector_key:
+            per_slot += 4 * math.prod(lay.vector_shape)
+        return int(capacity) * per_slot
+
+    def __len__(self) -> int:
+        """Number of complete transitions stored (some may still be unsampleable at the wrap)."""
+        return self.num_transitions
+
+    # ------------------------------------------------------------------ writing
+
+    def _write_obs(self, obs, step: int) -> int:
+        slot = self.pos
+        if self.has_next[slot]:  # overwriting the oldest transition
+            self.has_next[slot] = False
+            self.num_transitions -= 1
+        if self.frames is not None:
+            pixels = obs["pixels"]
+            self.frames[slot] = pixels[..., -self._layout.frame_shape[0] :].transpose(2, 0, 1)
+        if self._layout.vector_key == "state":
+            self.vectors[slot] = obs
+        elif self._layout.vector_key == "proprio":
+            self.vectors[slot] = obs["proprio"]
+        self.step_in_episode[slot] = step
+        self.pos = (slot + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+        return slot
+
+    def _continues_newest(self, obs) -> bool:
+        """Whether `obs` is the observation stored in the newest slot (the last `next_obs`)."""
+        if not self._episode_open:
+            return False
+        slot = (self.pos - 1) % self.capacity
+        if self.frames is not None:
+            newest = obs["pixels"][..., -self._layout.frame_shape[0] :].transpose(2, 0, 1)
+            if not np.array_equal(self.frames[slot], newest):
+                return False
+        if self._layout.vector_key == "state":
+            return np.array_equal(self.vectors[slot], np.asarray(obs, np.float32).reshape(self._layout.vector_shape))
+        if self._layout.vector_key == "proprio":
+            return np.array_equal(self.vectors[slot], np.asarray(obs["proprio"], np.float32))
+        return True
+
+    def add(self, obs, action, reward: float, next_obs, terminated: bool, truncated: bool) -> None:
+        """Store one env step. After `terminated or truncated` the next call starts a new episode.
+
+        An `obs` that is not the previous `next_obs` (a reset the buffer was not
+        told about, e.g. after resuming) also starts a new episode.
+        """
+        if self._continues_newest(obs):
+            slot = (self.pos - 1) % self.capacity
+        else:
+            slot = self._write_obs(obs, 0)
+        self.actions[slot] = np.asarray(action, np.float32).reshape(-1)
+        self.rewards[slot] = reward
+        self.terminated[slot] = bool(terminated)
+        self._write_obs(next_obs, int(self.step_in_episode[slot]) + 1)
+        self.has_next[slot] = True
+        self.num_transitions += 1
+        self._episode_open = not (terminated or truncated)
+
+    # ------------------------------------------------------------------ sampling
+
+    def _sampleable(self, idx: np.ndarray) -> np.ndarray:
+        """Complete transitions whose oldest stacked frame has not been overwritten."""
+        age = (self.pos - 1 - idx) % self.capacity  # 0 = newest slot
+        reach = np.minimum(self.step_in_episode[idx], self.frame_stack - 1) if self.frames is not None else 0
+        return self.has_next[idx] & (age + reach < self.size)
+
+    def sample_indices(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+        if self.num_transitions == 0:
+            raise ValueError("cannot sample from a replay buffer with no complete transitions")
+        idx = rng.integers(0, self.size, batch_size)
+        bad = ~self._sampleable(idx)
+        for _ in range(1000):  # rejection: almost every slot starts a sampleable transition
+            if not bad.any():
+                return idx
+            idx[bad] = rng.integers(0, self.size, int(bad.sum()))
+            bad[bad] = ~self._sampleable(idx[bad])
+        raise ValueError("replay buffer holds too few sampleable transitions")
+
+    def _stacked_frames(self, idx: np.ndarray) -> np.ndarray:
+        """(B, 3k, H, W): frames idx-k+1 .. idx, oldest first, clipped at each episode's first frame."""
+        k = self.frame_stack
+        back = np.arange(k - 1, -1, -1)  # oldest first, as the env concatenates them
+        back = np.minimum(back[None, :], self.step_in_episode[idx][:, None])
+        frames = self.frames[(idx[:, None] - back) % self.capacity]  # (B, k, C, H, W)
+        return frames.reshape(len(idx), -1, *frames.shape[3:])
+
+    def _obs(self, idx: np.ndarray):
+        vector = torch.from_numpy(self.vectors[idx]) if self.vectors is not None else None
+        if self.frames is None:
+            return vector
+        obs = {"pixels": torch.from_numpy(self._stacked_frames(idx))}
+        if vector is not None:
+            obs["proprio"] = vector
+        return obs
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
+        idx = self.sample_indices(batch_size, rng)
+        next_idx = (idx + 1) % self.capacity
+        return Batch(
+            obs=self._obs(idx),
+            action=torch.from_numpy(self.actions[idx]),
+            reward=torch.from_numpy(self.rewards[idx]),
+            next_obs=self._obs(next_idx),
+            not_done=torch.from_numpy(1.0 - self.terminated[idx].astype(np.float32)),
+        )
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The filled slots, oldest first, as numpy arrays (ready for np.savez)."""
+        order = (self.pos - self.size + np.arange(self.size)) % self.capacity
+        state = {
+            "actions": self.actions[order],
+            "rewards": self.rewards[order],
+            "terminated": self.terminated[order],
+            "has_next": self.has_next[order],
+            "step_in_episode": self.step_in_episode[order],
+            "episode_open": np.array(self._episode_open),
+            "frame_stack": np.array(self.frame_stack),
+        }
+        if self.frames is not None:
+            state["frames"] = self.frames[order]
+        if self.vectors is not None:
+            state["vectors"] = self.vectors[order]
+        return state
+
+    def load_state_dict(self, state) -> None:
+        """Restore from `state_dict()` (or the np.load of its savez); keeps the newest `capacity` slots."""
+        if int(state["frame_stack"]) != self.frame_stack:
+            raise ValueError(f"checkpoint has frame_stack={int(state['frame_stack'])}, buffer has {self.frame_stack}")
+        for key, array in (("frames", self.frames), ("vectors", self.vectors)):
+            if (array is None) != (key not in state):
+                raise ValueError(f"checkpoint and buffer disagree on whether observations have {key}")
+            if array is not None and tuple(state[key].shape[1:]) != array.shape[1:]:
+                raise ValueError(f"checkpoint {key} have shape {state[key].shape[1:]}, buffer {array.shape[1:]}")
+        has_next = np.asarray(state["has_next"])
+        keep = min(len(has_next), self.capacity)
+        start = len(has_next) - keep
+        has_next = has_next[start:].copy()
+        has_next[-1] = False  # the newest slot's next observation was never stored
+        self.has_next[:] = False
+        self.has_next[:keep] = has_next
+        self.actions[:keep] = state["actions"][start:]
+        self.rewards[:keep] = state["rewards"][start:]
+        self.terminated[:keep] = state["terminated"][start:]
+        self.step_in_episode[:keep] = state["step_in_episode"][start:]
+        if self.frames is not None:
+            self.frames[:keep] = state["frames"][start:]
+        if self.vectors is not None:
+            self.vectors[:keep] = state["vectors"][start:]
+        self.size = keep
+        self.pos = keep % self.capacity
+        self.num_transitions = int(has_next.sum())
+        self._episode_open = bool(state["episode_open"])
