@@ -49,7 +49,7 @@ def import_mujoco():
     """Import mujoco, turning a broken GL backend into one clear error."""
     try:
         import mujoco
-    except (AttributeError, ImportError, OSError) as exc:  # PyOpenGL raises AttributeError
+    except (AttributeError, ImportError, OSError, RuntimeError) as exc:  # PyOpenGL: AttributeError
         backend = os.environ.get("MUJOCO_GL", "")
         if isinstance(exc, ModuleNotFoundError) and exc.name == "mujoco":
             raise
