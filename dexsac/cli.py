@@ -1,0 +1,214 @@
+"""`dexsac train | eval`: flags generated from the settings dataclasses, one-line errors.
+
+`dexsac train` has one flag per field of `TrainConfig` and of each registered
+algorithm's config (SACConfig, ...): flag name = field name with dashes, help =
+the field's docstring, so a setting is written down once. Mistakes the user can
+fix print a single `dexsac: error: ...` line and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import json
+import sys
+import textwrap
+import types
+import typing
+from pathlib import Path
+
+ALGO_PREFIX = "algo:"  # argparse dest of algorithm settings, kept apart from TrainConfig's
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse whose errors are one line, like every other dexsac error."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        self.exit(2, f"dexsac: error: {message} (see: {self.prog} --help)\n")
+
+
+def field_docs(cls) -> dict[str, str]:
+    """The docstring under each field of a dataclass (the CleanRL / tyro convention)."""
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    except (OSError, TypeError, SyntaxError):
+        return {}
+    docs: dict[str, str] = {}
+    body = tree.body[0].body
+    for node, after in zip(body, body[1:]):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and isinstance(after, ast.Expr)
+            and isinstance(after.value, ast.Constant)
+            and isinstance(after.value.value, str)
+        ):
+            docs[node.target.id] = " ".join(after.value.value.split())
+    return docs
+
+
+def _int(text: str) -> int:
+    """An int that also reads 1e6 and 100_000."""
+    value = float(text.replace("_", ""))
+    if not value.is_integer():
+        raise ValueError(text)
+    return int(value)
+
+
+_int.__name__ = "int"  # argparse names the type in its error message
+
+
+class _StoreTuple(argparse.Action):
+    """nargs="+" values as a tuple, the type of the dataclass default (so resume compares equal)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        setattr(namespace, self.dest, tuple(values))
+
+
+def _flag_kwargs(hint) -> dict:
+    """argparse keyword arguments for a field's type: bool, int, float, str, Literal, Optional, tuple."""
+    args = typing.get_args(hint)
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        hint = next(arg for arg in args if arg is not type(None))
+        args = typing.get_args(hint)
+    origin = typing.get_origin(hint)
+    if hint is bool:
+        return {"action": argparse.BooleanOptionalAction}
+    if origin is typing.Literal:
+        return {"choices": list(args), "type": type(args[0])}
+    if origin in (tuple, list):
+        item = args[0] if args else str
+        return {"nargs": "+", "type": _int if item is int else item, "action": _StoreTuple}
+    return {"type": _int if hint is int else hint}
+
+
+def _add_fields(parser: argparse._ArgumentGroup, cls, dest_prefix: str = "", skip=()) -> list[str]:
+    hints = typing.get_type_hints(cls)
+    docs = field_docs(cls)
+    added = []
+    for f in dataclasses.fields(cls):
+        if f.name in skip or not f.init:
+            continue
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        kwargs = _flag_kwargs(hints[f.name])
+        if f.name == "algo":
+            from dexsac.train import ALGORITHMS
+
+            kwargs["choices"] = list(ALGORITHMS)
+        help_text = docs.get(f.name, "")
+        if "default" not in help_text:
+            help_text += f" (default: {default})"
+        if kwargs.get("action") is not argparse.BooleanOptionalAction and "choices" not in kwargs:
+            kwargs["metavar"] = f.name.upper()
+        parser.add_argument(
+            "--" + f.name.replace("_", "-"),
+            dest=dest_prefix + f.name,
+            default=argparse.SUPPRESS,  # absent flags stay absent: --resume keeps the saved value
+            help=help_text,
+            **kwargs,
+        )
+        added.append(f.name)
+    return added
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from dexsac.train import ALGORITHMS, TrainConfig
+
+    parser = _Parser(prog="dexsac", description="Soft Actor-Critic for dexterous valve turning, headless.")
+    commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    train = commands.add_parser(
+        "train",
+        help="train an agent",
+        description="Train an agent; writes config.json, metrics.csv, checkpoints/ and videos/ into --out.",
+    )
+    train_fields = _add_fields(train.add_argument_group("run"), TrainConfig)
+    seen = set(train_fields)
+    for name, algorithm in ALGORITHMS.items():
+        # One flag per setting name: a name two algorithms share (lr) is one flag for both.
+        group = train.add_argument_group(f"{name} hyperparameters")
+        seen.update(_add_fields(group, algorithm.config_cls, ALGO_PREFIX, skip=seen))
+
+    evaluate = commands.add_parser(
+        "eval",
+        help="evaluate a run's checkpoint",
+        description="Evaluate a run's latest checkpoint with the deterministic policy; prints JSON.",
+    )
+    evaluate.add_argument("run_dir", metavar="DIR", help="run directory written by dexsac train")
+    evaluate.add_argument("--episodes", type=_int, default=None, help="episodes (default: the run's eval_episodes)")
+    evaluate.add_argument("--video", metavar="PATH", default=None, help="write an H.264 MP4 of the episodes")
+    evaluate.add_argument("--json", metavar="PATH", default=None, help="also write the results to this JSON file")
+    evaluate.add_argument("--checkpoint", metavar="PATH", default=None, help="checkpoint folder (default: latest)")
+    evaluate.add_argument("--seed", type=_int, default=None, help="evaluation seed (default: the run's seed)")
+    evaluate.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto", help="torch device")
+    evaluate.add_argument("--torch-threads", type=_int, default=1, help="torch CPU threads")
+    return parser
+
+
+def _train(args: argparse.Namespace) -> None:
+    from dexsac.train import ALGORITHMS, TrainConfig, resume_settings, train
+
+    given = {key: value for key, value in vars(args).items() if key != "command"}
+    algo_given = {key[len(ALGO_PREFIX) :]: value for key, value in given.items() if key.startswith(ALGO_PREFIX)}
+    train_given = {key: value for key, value in given.items() if not key.startswith(ALGO_PREFIX)}
+    algo = train_given.get("algo", TrainConfig.algo)
+    config_cls = ALGORITHMS[algo].config_cls
+    known = {f.name for f in dataclasses.fields(config_cls)}
+    foreign = sorted(set(algo_given) - known)
+    if foreign:
+        flags = ", ".join("--" + name.replace("_", "-") for name in foreign)
+        raise ValueError(f"{flags} not a setting of --algo {algo}")
+    if train_given.get("resume"):
+        cfg, algo_cfg = resume_settings(train_given, algo_given)
+    else:
+        cfg, algo_cfg = TrainConfig(**train_given), config_cls(**algo_given)
+    run_dir = train(cfg, algo_cfg)
+    print(f"run written to {run_dir}")
+
+
+def _eval(args: argparse.Namespace) -> None:
+    from dexsac.evaluate import evaluate_run
+
+    result = evaluate_run(
+        args.run_dir,
+        episodes=args.episodes,
+        seed=args.seed,
+        video_path=args.video,
+        checkpoint=args.checkpoint,
+        device=args.device,
+        torch_threads=args.torch_threads,
+    )
+    text = json.dumps(result, indent=2)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(text + "\n")
+    print(text)
+
+
+COMMANDS = {"train": _train, "eval": _eval}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the `dexsac` console script."""
+    import dexsac  # noqa: F401 - chooses the GL backend and registers the envs before anything renders
+    from dexsac.envs.rendering import RenderingUnavailableError
+    from dexsac.errors import DexsacError
+    from dexsac.replay import BufferTooLargeError
+
+    try:
+        args = build_parser().parse_args(argv)
+        COMMANDS[args.command](args)
+    except (ValueError, DexsacError, RenderingUnavailableError, BufferTooLargeError, FileNotFoundError) as exc:
+        message = " ".join(str(exc).split()) or type(exc).__name__
+        print(f"dexsac: error: {message}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("dexsac: interrupted (a run continues from its latest checkpoint with --resume)", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
