@@ -155,11 +155,12 @@ def test_two_valve_angles_give_clearly_different_images():
     assert changed.mean() > 0.05
 
 
+@pytest.mark.parametrize("size", [32, 64])
 @pytest.mark.parametrize("angle", [0.0, 1.0, 2.5, -2.0])
-def test_red_spoke_is_visible_and_points_along_the_valve_angle(angle):
-    frame = _pixels_at(angle)
+def test_red_spoke_is_visible_and_points_along_the_valve_angle(angle, size):
+    frame = _pixels_at(angle, size)
     mask = _red_mask(frame)
-    assert mask.sum() > 40  # of 64 x 64 pixels
+    assert mask.mean() > 0.04  # the spoke covers about 7% of the image
     rows, cols = np.nonzero(mask)
     centre = (frame.shape[0] - 1) / 2
     # The palm camera's image "up" is world +x and "right" is world -y.
