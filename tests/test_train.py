@@ -1,0 +1,148 @@
+"""The training loop: run-directory contents, seeding, checkpoints, resume and its metrics bookkeeping."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from dexsac.agents.sac import SACConfig
+from dexsac.errors import DexsacError
+from dexsac.evaluate import evaluate_run
+from dexsac.train import METRIC_COLUMNS, MetricsLog, TrainConfig, latest_checkpoint, load_checkpoint, train
+
+CONTRACT_COLUMNS = ["step", "wall_time_s", "robot_time_s", "eval_return", "eval_success_rate", "alpha", "steps_per_s"]
+
+
+def tiny(out, steps=300, **overrides) -> tuple[TrainConfig, SACConfig]:
+    cfg = dict(env="Pendulum-v1", steps=steps, eval_every=100, eval_episodes=1, out=str(out), progress=False)
+    cfg.update({k: v for k, v in overrides.items() if k in TrainConfig.__dataclass_fields__})
+    sac = dict(learning_starts=100, batch_size=32, hidden_sizes=(32, 32))
+    sac.update({k: v for k, v in overrides.items() if k in SACConfig.__dataclass_fields__})
+    return TrainConfig(**cfg), SACConfig(**sac)
+
+
+def read_metrics(run_dir) -> list[dict[str, str]]:
+    with open(run_dir / "metrics.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "pendulum"
+    train(*tiny(out))
+    return out
+
+
+def test_run_writes_config_metrics_and_checkpoints(run_dir):
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["train"]["env"] == "Pendulum-v1" and config["train"]["seed"] == 0
+    assert config["algo"] == "sac" and config["algo_config"]["batch_size"] == 32
+    assert config["env"]["dt"] == pytest.approx(0.05)
+    assert set(config["versions"]) >= {"dexsac", "torch", "mujoco", "gymnasium", "numpy", "python"}
+
+    rows = read_metrics(run_dir)
+    assert [int(r["step"]) for r in rows] == [100, 200, 300]
+    assert set(CONTRACT_COLUMNS) <= set(rows[0]) and set(METRIC_COLUMNS) <= set(rows[0])
+    for row in rows:
+        assert float(row["robot_time_s"]) == pytest.approx(int(row["step"]) * 0.05)
+        assert row["eval_success_rate"] == ""  # Pendulum has no notion of success
+        assert 0 < float(row["wall_time_s"]) <= float(row["wall_time_total_s"])
+    assert float(rows[-1]["critic_loss"]) > 0 and 0 < float(rows[-1]["alpha"]) <= 1
+
+    latest = latest_checkpoint(run_dir)
+    assert latest.name == "step_000000300" and (latest / "replay.npz").exists()
+    older = run_dir / "checkpoints" / "step_000000100"
+    assert (older / "agent.pt").exists() and not (older / "replay.npz").exists()  # the buffer is kept once
+    ckpt = load_checkpoint(latest)
+    assert ckpt["trainer"]["step"] == 300 and ckpt["trainer"]["train_episodes"] == 1  # 200-step episodes
+
+
+def test_eval_of_final_checkpoint_reproduces_last_metrics_row(run_dir):
+    result = evaluate_run(run_dir)
+    assert result["step"] == 300 and result["episodes"] == 1
+    assert result["mean_return"] == pytest.approx(float(read_metrics(run_dir)[-1]["eval_return"]), abs=1e-6)
+
+
+def test_same_seed_same_run(tmp_path):
+    returns = []
+    for name in ("a", "b"):
+        train(*tiny(tmp_path / name, steps=150, eval_every=150))
+        returns.append([r["eval_return"] for r in read_metrics(tmp_path / name)])
+    assert returns[0] == returns[1]
+
+
+def test_existing_run_is_not_overwritten(run_dir):
+    with pytest.raises(DexsacError, match="already holds a run.*--resume"):
+        train(*tiny(run_dir))
+
+
+def test_resume_without_checkpoint_is_a_clear_error(tmp_path):
+    with pytest.raises(DexsacError, match="no run in"):
+        train(*tiny(tmp_path / "nothing", resume=True))
+
+
+def test_corrupt_checkpoint_is_a_clear_error(run_dir, tmp_path):
+    copy = tmp_path / "copy"
+    shutil.copytree(run_dir, copy)
+    agent_file = latest_checkpoint(copy) / "agent.pt"
+    agent_file.write_bytes(agent_file.read_bytes()[:100])
+    with pytest.raises(DexsacError, match="corrupt checkpoint"):
+        train(*tiny(copy, resume=True))
+
+
+def test_resume_with_changed_settings_is_refused(run_dir, tmp_path):
+    copy = tmp_path / "copy"
+    shutil.copytree(run_dir, copy)
+    with pytest.raises(DexsacError, match="batch_size 32 -> 64"):
+        train(*tiny(copy, steps=400, resume=True, batch_size=64))
+
+
+def test_resume_continues_and_recomputes_rows_past_the_checkpoint(run_dir, tmp_path):
+    copy = tmp_path / "copy"
+    shutil.copytree(run_dir, copy)
+    # A run killed after writing the row of step 400 but before its checkpoint left this behind:
+    with open(copy / "metrics.csv", "a") as f:
+        f.write("400,1.0,1.0,20.0,-9999.0\n")
+    train(*tiny(copy, steps=500, resume=True))
+    rows = read_metrics(copy)
+    assert [int(r["step"]) for r in rows] == [100, 200, 300, 400, 500]
+    assert float(rows[3]["eval_return"]) != -9999.0
+    assert float(rows[3]["wall_time_s"]) > float(rows[2]["wall_time_s"])  # elapsed time carried over
+    ckpt = load_checkpoint(latest_checkpoint(copy))
+    assert ckpt["trainer"]["step"] == 500
+    # The buffer grew to the longer run and kept what came before the resume (minus the slots
+    # that episode-final observations take once it is full).
+    replay = ckpt["replay"]
+    assert len(replay["has_next"]) == 500 and int(replay["has_next"].sum()) >= 500 - 5
+    assert json.loads((copy / "config.json").read_text())["train"]["steps"] == 500
+
+
+def test_metrics_log_drops_a_row_cut_short_by_a_kill(tmp_path):
+    log = MetricsLog(tmp_path / "metrics.csv")
+    log.append({"step": 100, "eval_return": -1.5})
+    log.append({"step": 200, "eval_return": -1.0})
+    with open(tmp_path / "metrics.csv", "a") as f:
+        f.write("3")  # the first byte of a row for step 300
+    reread = MetricsLog(tmp_path / "metrics.csv")
+    assert [r["step"] for r in reread.rows] == ["100", "200"]
+    reread.keep_until(100)
+    assert [r["step"] for r in MetricsLog(tmp_path / "metrics.csv").rows] == ["100"]
+
+
+def test_new_metric_columns_rewrite_the_header(tmp_path):
+    log = MetricsLog(tmp_path / "metrics.csv")
+    log.append({"step": 100, "eval_return": -1.5})
+    log.append({"step": 200, "eval_return": -1.0, "new_loss": 0.25})
+    rows = read_metrics(tmp_path)
+    assert rows[0]["new_loss"] == "" and float(rows[1]["new_loss"]) == 0.25
+
+
+def test_bad_settings_are_value_errors(tmp_path):
+    for bad in ({"steps": 0}, {"steps": -3}, {"eval_every": 0}, {"video_every": -1}, {"seed": -1}):
+        with pytest.raises(ValueError):
+            tiny(tmp_path / "x", **bad)[0].validate()
+    assert not np.any([p.exists() for p in tmp_path.iterdir()])
