@@ -1,0 +1,244 @@
+"""Networks for SAC: observation encoders, the tanh-Gaussian actor, fused twin critics.
+
+Pixel observations reach the networks as uint8 tensors, channels first
+(B, 3k, H, W), exactly as the replay buffer returns them; `act` in the agent
+transposes the env's H x W x 3k frames once. State observations are float32.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from gymnasium import spaces
+from torch import nn
+
+LOG_STD_MIN = -5.0
+LOG_STD_MAX = 2.0
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+def mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> nn.Sequential:
+    """Linear -> ReLU blocks of the given widths, then a linear output layer."""
+    layers: list[nn.Module] = []
+    for width in hidden:
+        layers += [nn.Linear(in_dim, width), nn.ReLU()]
+        in_dim = width
+    layers.append(nn.Linear(in_dim, out_dim))
+    return nn.Sequential(*layers)
+
+
+# ----------------------------------------------------------------------------- pixels
+
+
+def preprocess_pixels(pixels: torch.Tensor) -> torch.Tensor:
+    """uint8 [0, 255] -> float [-0.5, 0.5] (DrQ-v2's obs / 255 - 0.5)."""
+    return pixels.float().div_(255.0).sub_(0.5)
+
+
+def random_shift(pixels: torch.Tensor, pad: int = 4, generator: torch.Generator | None = None) -> torch.Tensor:
+    """DrQ's augmentation: pad each image by `pad` (replicating edges), crop back at a random offset.
+
+    Works on any dtype (uint8 included) and draws one integer shift per image, so
+    every output pixel is an input pixel moved by at most `pad` in each axis. The
+    padding is never materialised: clamped gather indices replicate the edges.
+    """
+    if pad <= 0:
+        return pixels
+    b, c, h, w = pixels.shape
+    shift = torch.randint(0, 2 * pad + 1, (b, 2), device=pixels.device, generator=generator) - pad
+    rows = (torch.arange(h, device=pixels.device) + shift[:, :1]).clamp_(0, h - 1)  # (B, H)
+    cols = (torch.arange(w, device=pixels.device) + shift[:, 1:]).clamp_(0, w - 1)  # (B, W)
+    flat_index = (rows[:, :, None] * w + cols[:, None, :]).view(b, 1, h * w).expand(b, c, h * w)
+    return pixels.reshape(b, c, h * w).gather(2, flat_index).view(b, c, h, w)
+
+
+class CompactEncoder(nn.Module):
+    """The SAC paper's image encoder, sized for CPUs: two 3x3 SAME convs, each followed by 2x2 max-pool.
+
+    The paper's four filters: for 32x32 inputs the flattened output is 4 x 8 x 8 = 256 values.
+    """
+
+    def __init__(self, in_channels: int, image_size: int, filters: int = 4):
+        super().__init__()
+        # max-pool before ReLU: the same function (ReLU is monotonic), with a quarter of the ReLU work.
+        self.convs = nn.Sequential(
+            nn.Conv2d(in_channels, filters, 3, padding=1),
+            nn.MaxPool2d(2),
+            nn.ReLU(),
+            nn.Conv2d(filters, filters, 3, padding=1),
+            nn.MaxPool2d(2),
+            nn.ReLU(),
+            nn.Flatten(),
+        )
+        self.repr_dim = filters * (image_size // 4) ** 2
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.convs(x)
+
+
+class DrQEncoder(nn.Module):
+    """DrQ-v2's encoder (for 84x84 frame stacks, on GPUs): 32 3x3 filters, stride 2 then three of stride 1."""
+
+    def __init__(self, in_channels: int, image_size: int, filters: int = 32):
+        super().__init__()
+        self.convs = nn.Sequential(
+            nn.Conv2d(in_channels, filters, 3, stride=2),
+            nn.ReLU(),
+            nn.Conv2d(filters, filters, 3, stride=1),
+            nn.ReLU(),
+            nn.Conv2d(filters, filters, 3, stride=1),
+            nn.ReLU(),
+            nn.Conv2d(filters, filters, 3, stride=1),
+            nn.ReLU(),
+            nn.Flatten(),
+        )
+        side = (image_size - 3) // 2 + 1 - 6
+        self.repr_dim = filters * side**2
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.convs(x)
+
+
+CONV_ENCODERS = {"compact": CompactEncoder, "drq": DrQEncoder}
+
+
+class ObservationEncoder(nn.Module):
+    """Observation -> feature vector. The one place that knows what an observation looks like.
+
+    - Box: the float vector, flattened (no parameters).
+    - Dict {"pixels", optional "proprio"}: conv net (`filters` None: the preset's) on obs/255 - 0.5, then (if
+      `feature_dim`) Linear -> LayerNorm -> tanh as in SAC-AE, then proprio appended.
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        encoder: str = "compact",
+        feature_dim: int = 50,
+        filters: int | None = None,
+    ):
+        super().__init__()
+        self.pixels = isinstance(observation_space, spaces.Dict)
+        if not self.pixels:
+            if not isinstance(observation_space, spaces.Box):
+                raise ValueError(f"SAC needs Box or Dict observations, got {type(observation_space).__name__}")
+            self.out_dim = int(math.prod(observation_space.shape))
+            return
+        keys = set(observation_space.spaces)
+        if "pixels" not in keys or keys - {"pixels", "proprio"}:
+            raise ValueError(f"Dict observations must hold 'pixels' and optionally 'proprio', got {sorted(keys)}")
+        if encoder not in CONV_ENCODERS:
+            raise ValueError(f"unknown encoder {encoder!r}; choose one of {', '.join(CONV_ENCODERS)}")
+        h, w, c = observation_space["pixels"].shape
+        if h != w:
+            raise ValueError(f"encoders expect square images, got {h}x{w}")
+        self.conv = CONV_ENCODERS[encoder](c, h, **({"filters": filters} if filters else {}))
+        # NHWC: CPU max-pool and conv kernels run several times faster on it (5x for the pool).
+        self.conv.to(memory_format=torch.channels_last)
+        dim = self.conv.repr_dim
+        if feature_dim:
+            self.project = nn.Sequential(nn.Linear(dim, feature_dim), nn.LayerNorm(feature_dim), nn.Tanh())
+            dim = feature_dim
+        else:
+            self.project = nn.Identity()
+        self.proprio_dim = int(math.prod(observation_space["proprio"].shape)) if "proprio" in keys else 0
+        self.out_dim = dim + self.proprio_dim
+
+    def forward(self, obs: torch.Tensor | dict[str, torch.Tensor]) -> torch.Tensor:
+        if not self.pixels:
+            return obs.float().flatten(1)
+        pixels = preprocess_pixels(obs["pixels"]).contiguous(memory_format=torch.channels_last)
+        features = self.project(self.conv(pixels))
+        if self.proprio_dim:
+            features = torch.cat([features, obs["proprio"].float().flatten(1)], dim=1)
+        return features
+
+
+# ----------------------------------------------------------------------------- actor
+
+
+def tanh_gaussian_log_prob(pre_tanh: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+    """log pi(a) for a = tanh(u), u ~ N(mean, std): the Gaussian density minus log|da/du|, summed over dims.
+
+    log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)): exact, and finite where tanh saturates.
+    """
+    gaussian = -0.5 * ((pre_tanh - mean) / log_std.exp()).pow(2) - log_std - _HALF_LOG_2PI
+    log_det_jacobian = 2.0 * (math.log(2.0) - pre_tanh - F.softplus(-2.0 * pre_tanh))
+    return (gaussian - log_det_jacobian).sum(-1)
+
+
+class Actor(nn.Module):
+    """Tanh-squashed diagonal Gaussian policy; log-std soft-clamped into [LOG_STD_MIN, LOG_STD_MAX]."""
+
+    def __init__(self, in_dim: int, action_dim: int, hidden: Sequence[int] = (256, 256)):
+        super().__init__()
+        self.net = mlp(in_dim, hidden, 2 * action_dim)
+
+    def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, raw_log_std = self.net(features).chunk(2, dim=-1)
+        # tanh keeps gradients alive at the bounds, where a hard clamp would zero them.
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(raw_log_std) + 1.0)
+        return mean, log_std
+
+    def sample(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """A reparameterised action in (-1, 1) and its log-probability."""
+        mean, log_std = self(features)
+        pre_tanh = mean + log_std.exp() * torch.randn_like(mean)
+        return torch.tanh(pre_tanh), tanh_gaussian_log_prob(pre_tanh, mean, log_std)
+
+    def deterministic(self, features: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self(features)[0])
+
+
+# ----------------------------------------------------------------------------- critics
+
+
+class TwinQ(nn.Module):
+    """`num_q` Q-networks evaluated together: one matmul per layer for all of them.
+
+    The first layer's input is shared, so its weights are concatenated into one
+    (in, num_q * width) matrix; deeper layers are batched with torch.baddbmm over
+    stacked (num_q, in, out) weights. Each network is initialised like nn.Linear.
+    Returns Q-values of shape (num_q, B).
+    """
+
+    def __init__(self, in_dim: int, hidden: Sequence[int] = (256, 256), num_q: int = 2):
+        super().__init__()
+        if not hidden:
+            raise ValueError("TwinQ needs at least one hidden layer")
+        self.num_q = num_q
+        self.width0 = hidden[0]
+        self.w0 = nn.Parameter(torch.empty(in_dim, num_q * hidden[0]))
+        self.b0 = nn.Parameter(torch.empty(num_q * hidden[0]))
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in zip(hidden, [*hidden[1:], 1]):
+            self.weights.append(nn.Parameter(torch.empty(num_q, fan_in, fan_out)))
+            self.biases.append(nn.Parameter(torch.empty(num_q, 1, fan_out)))
+        self.reset_parameters(in_dim)
+
+    @torch.no_grad()
+    def reset_parameters(self, in_dim: int) -> None:
+        # nn.Linear's default: U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weights and biases alike.
+        bound = 1.0 / math.sqrt(in_dim)
+        self.w0.uniform_(-bound, bound)
+        self.b0.uniform_(-bound, bound)
+        for w, b in zip(self.weights, self.biases):
+            bound = 1.0 / math.sqrt(w.shape[1])
+            w.uniform_(-bound, bound)
+            b.uniform_(-bound, bound)
+
+    def forward(self, features: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([features, action], dim=-1)
+        batch = x.shape[0]
+        h = torch.addmm(self.b0, x, self.w0).relu_()  # (B, num_q * width)
+        h = h.view(batch, self.num_q, self.width0).transpose(0, 1)  # (num_q, B, width)
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            h = torch.baddbmm(b, h, w)
+            if i < last:
+                h = h.relu_()
+        return h.squeeze(-1)

@@ -1,0 +1,283 @@
+"""SAC: the tanh-Gaussian density, gradient routing, target updates, temperature, and a learning check."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+from torch import distributions as D
+
+from dexsac.agents.networks import (
+    Actor,
+    CompactEncoder,
+    DrQEncoder,
+    TwinQ,
+    random_shift,
+    tanh_gaussian_log_prob,
+)
+from dexsac.agents.sac import SAC, SACConfig, soft_update
+from dexsac.replay import Batch, ReplayBuffer
+
+ACTIONS = spaces.Box(-1.0, 1.0, (3,), np.float32)
+SMALL = dict(hidden_sizes=(32, 32), batch_size=16, feature_dim=16)
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    yield
+    torch.set_num_threads(previous)
+
+
+def pixel_space(proprio: bool, side: int = 16, channels: int = 3) -> spaces.Dict:
+    parts = {"pixels": spaces.Box(0, 255, (side, side, channels), np.uint8)}
+    if proprio:
+        parts["proprio"] = spaces.Box(-np.inf, np.inf, (4,), np.float32)
+    return spaces.Dict(parts)
+
+
+def random_batch(observation_space: spaces.Space, n: int = 16) -> Batch:
+    def obs():
+        if isinstance(observation_space, spaces.Box):
+            return torch.randn(n, *observation_space.shape)
+        h, w, c = observation_space["pixels"].shape
+        out = {"pixels": torch.randint(0, 256, (n, c, h, w), dtype=torch.uint8)}
+        if "proprio" in observation_space.spaces:
+            out["proprio"] = torch.randn(n, *observation_space["proprio"].shape)
+        return out
+
+    return Batch(obs(), torch.rand(n, 3) * 2 - 1, torch.randn(n), obs(), (torch.rand(n) > 0.1).float())
+
+
+def params(module: torch.nn.Module) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in module.parameters()]
+
+
+def changed(before: list[torch.Tensor], module: torch.nn.Module) -> bool:
+    return any(not torch.equal(b, p) for b, p in zip(before, module.parameters()))
+
+
+# ----------------------------------------------------------------------------- networks
+
+
+def test_tanh_gaussian_log_prob_matches_change_of_variables():
+    mean = torch.tensor([[0.3, -1.2, 0.0], [1.5, 0.2, -0.7]], dtype=torch.float64)
+    log_std = torch.tensor([[-0.5, 0.1, -1.0], [0.3, -2.0, 0.0]], dtype=torch.float64)
+    pre_tanh = mean + log_std.exp() * torch.randn(2, 3, dtype=torch.float64)
+    reference = D.TransformedDistribution(
+        D.Independent(D.Normal(mean, log_std.exp()), 1), [D.TanhTransform(cache_size=1)]
+    ).log_prob(torch.tanh(pre_tanh))
+    torch.testing.assert_close(tanh_gaussian_log_prob(pre_tanh, mean, log_std), reference)
+    # Finite where tanh saturates (the naive log(1 - tanh(u)^2) is -inf at u = 20).
+    assert torch.isfinite(tanh_gaussian_log_prob(torch.full((1, 3), 20.0), torch.zeros(1, 3), torch.zeros(1, 3))).all()
+
+
+def test_actor_samples_in_bounds_with_clamped_log_std():
+    actor = Actor(5, 3, (16,))
+    with torch.no_grad():
+        actor.net[-1].bias.fill_(100.0)  # push mean and log-std far out
+    mean, log_std = actor(torch.randn(64, 5))
+    assert log_std.max() <= 2.0 and log_std.min() >= -5.0
+    action, log_prob = actor.sample(torch.randn(64, 5))
+    assert action.abs().max() <= 1.0 and torch.isfinite(log_prob).all() and log_prob.shape == (64,)
+
+
+def test_twin_q_equals_two_separate_mlps():
+    q = TwinQ(7, (8, 6))
+    x, a = torch.randn(5, 4), torch.randn(5, 3)
+    out = q(x, a)
+    xa = torch.cat([x, a], 1)
+    for i in range(2):
+        h = torch.relu(xa @ q.w0[:, i * 8 : (i + 1) * 8] + q.b0[i * 8 : (i + 1) * 8])
+        h = torch.relu(h @ q.weights[0][i] + q.biases[0][i])
+        torch.testing.assert_close(out[i], (h @ q.weights[1][i] + q.biases[1][i]).squeeze(-1))
+    assert not torch.allclose(out[0], out[1])  # independently initialised
+
+
+def test_random_shift_keeps_shape_and_shifts_by_at_most_pad():
+    pad = 2
+    images = torch.randint(0, 256, (6, 3, 10, 10), dtype=torch.uint8)
+    out = random_shift(images, pad)
+    assert out.shape == images.shape and out.dtype == torch.uint8
+    padded = torch.nn.functional.pad(images.float(), (pad,) * 4, mode="replicate")
+    for img, shifted in zip(padded, out.float()):
+        crops = [img[:, dy : dy + 10, dx : dx + 10] for dy in range(2 * pad + 1) for dx in range(2 * pad + 1)]
+        assert any(torch.equal(c, shifted) for c in crops)
+    assert not all(torch.equal(a, b) for a, b in zip(random_shift(images, pad), images))
+
+
+def test_encoder_presets_output_sizes():
+    assert CompactEncoder(3, 32)(torch.zeros(2, 3, 32, 32)).shape == (2, CompactEncoder(3, 32).repr_dim)
+    drq = DrQEncoder(9, 84)
+    assert drq.repr_dim == 32 * 35 * 35
+    assert drq(torch.zeros(1, 9, 84, 84)).shape == (1, drq.repr_dim)
+
+
+def test_soft_update():
+    source, target = torch.nn.Linear(3, 2), torch.nn.Linear(3, 2)
+    original = params(target)
+    soft_update(target, source, 0.0)
+    assert not changed(original, target)
+    soft_update(target, source, 0.25)
+    for t, o, s in zip(target.parameters(), original, source.parameters()):
+        torch.testing.assert_close(t, 0.75 * o + 0.25 * s)
+    soft_update(target, source, 1.0)
+    for t, s in zip(target.parameters(), source.parameters()):
+        torch.testing.assert_close(t, s)
+
+
+# ----------------------------------------------------------------------------- agent
+
+
+def test_alpha_moves_toward_target_entropy():
+    agent = SAC(spaces.Box(-1, 1, (4,), np.float32), ACTIONS, SACConfig(**SMALL))
+    start = agent.alpha.item()
+    agent.update_alpha(agent.target_entropy + 1.0)  # too random: lower the temperature
+    assert agent.alpha.item() < start
+    for _ in range(3):
+        agent.update_alpha(agent.target_entropy - 1.0)  # too deterministic: raise it
+    assert agent.alpha.item() > start
+    assert agent.target_entropy == -3.0
+
+
+@pytest.mark.parametrize("proprio", [False, True])
+def test_critic_trains_the_encoder_and_the_actor_does_not(proprio, monkeypatch):
+    space = pixel_space(proprio)
+    agent = SAC(space, ACTIONS, SACConfig(**SMALL))
+    batch = random_batch(space)
+
+    before_encoder, before_actor = params(agent.encoder), params(agent.actor)
+    monkeypatch.setattr(agent, "update_critic", lambda batch, features=None: {})
+    agent.update(batch)  # actor and alpha steps only
+    assert changed(before_actor, agent.actor)
+    assert not changed(before_encoder, agent.encoder)
+    assert all(p.grad is None for p in agent.encoder.parameters())
+    monkeypatch.undo()
+
+    before_encoder, before_actor, before_critic = params(agent.encoder), params(agent.actor), params(agent.critic)
+    monkeypatch.setattr(agent, "update_actor", lambda features: {"entropy": 0.0})
+    agent.update(batch)  # critic step only
+    assert changed(before_encoder, agent.encoder) and changed(before_critic, agent.critic)
+    assert not changed(before_actor, agent.actor)
+
+
+def test_actor_step_leaves_critic_weights_without_gradients():
+    agent = SAC(spaces.Box(-1, 1, (4,), np.float32), ACTIONS, SACConfig(**SMALL))
+    before = params(agent.critic)
+    agent.update_actor(torch.randn(16, 4))
+    assert not changed(before, agent.critic)
+    assert all(p.grad is None and p.requires_grad for p in agent.critic.parameters())
+
+
+@pytest.mark.parametrize(
+    "space",
+    [spaces.Box(-1, 1, (4,), np.float32), pixel_space(False), pixel_space(True), pixel_space(True, 84, 9)],
+    ids=["box", "pixels", "pixels+proprio", "drq-84x84x9"],
+)
+def test_update_runs_and_losses_are_finite(space):
+    encoder = "drq" if isinstance(space, spaces.Dict) and space["pixels"].shape[0] == 84 else "compact"
+    agent = SAC(space, ACTIONS, SACConfig(**SMALL, encoder=encoder))
+    target_before = params(agent.target_critic)
+    for _ in range(2):
+        metrics = agent.update(random_batch(space, 4 if encoder == "drq" else 16))
+    assert set(metrics) >= {"critic_loss", "q_mean", "actor_loss", "entropy", "alpha_loss", "alpha"}
+    assert all(math.isfinite(v) for v in metrics.values())
+    assert changed(target_before, agent.target_critic)
+    obs = space.sample()
+    action = agent.act(obs)
+    assert action.shape == (3,) and action.dtype == np.float32 and np.abs(action).max() <= 1.0
+    assert np.array_equal(agent.act(obs, deterministic=True), agent.act(obs, deterministic=True))
+
+
+def test_state_dict_round_trip_restores_behaviour():
+    space = pixel_space(True)
+    config = SACConfig(**SMALL)
+    agent = SAC(space, ACTIONS, config)
+    for _ in range(2):
+        agent.update(random_batch(space))
+    restored = SAC(space, ACTIONS, config)
+    restored.load_state_dict(copy.deepcopy(agent.state_dict()))
+    obs = space.sample()
+    assert np.array_equal(agent.act(obs, deterministic=True), restored.act(obs, deterministic=True))
+    assert restored.alpha.item() == agent.alpha.item() and restored.num_updates == 2
+    batch = random_batch(space)
+    torch.manual_seed(1)
+    a = agent.update(batch)
+    torch.manual_seed(1)
+    b = restored.update(batch)
+    assert a == b  # optimiser moments restored too
+
+
+def test_sac_learns_from_replay_buffer_batches():
+    """The agent consumes ReplayBuffer batches as they come (dict, uint8, channels first)."""
+    space = pixel_space(True, side=8, channels=6)
+    buffer = ReplayBuffer(space, ACTIONS, capacity=64, frame_stack=2)
+    rng = np.random.default_rng(0)
+    obs = space.sample()
+    for t in range(40):
+        nxt = space.sample()
+        buffer.add(obs, ACTIONS.sample(), 0.0, nxt, False, t % 10 == 9)
+        obs = nxt
+    agent = SAC(space, ACTIONS, SACConfig(**SMALL))
+    metrics = agent.update(buffer.sample(16, rng))
+    assert math.isfinite(metrics["critic_loss"])
+
+
+# ----------------------------------------------------------------------------- learning (slow)
+
+
+def evaluate(agent: SAC, env, episodes: int, seed: int) -> float:
+    returns = []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed + episode)
+        done, total = False, 0.0
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(agent.act(obs, deterministic=True))
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    return float(np.mean(returns))
+
+
+def train_pendulum(seed: int, steps: int = 15_000, threshold: float = -250.0) -> tuple[float, int]:
+    """State SAC on Pendulum-v1; returns (best eval return, step it was reached), stopping at the threshold."""
+    from dexsac.envs import make_env
+
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    env, eval_env = make_env("Pendulum-v1", "state"), make_env("Pendulum-v1", "state")
+    config = SACConfig(learning_starts=1_000)
+    agent = SAC(env.observation_space, env.action_space, config)
+    buffer = ReplayBuffer(env.observation_space, env.action_space, steps)
+    env.action_space.seed(seed)
+    obs, _ = env.reset(seed=seed)
+    best, best_step = -math.inf, steps
+    for step in range(1, steps + 1):
+        action = env.action_space.sample() if step <= config.learning_starts else agent.act(obs)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        buffer.add(obs, action, reward, next_obs, terminated, truncated)
+        obs = next_obs if not (terminated or truncated) else env.reset()[0]
+        if step > config.learning_starts:
+            for _ in range(config.updates_per_step):
+                agent.update(buffer.sample(config.batch_size, rng))
+        if step >= 4_000 and step % 1_000 == 0:
+            score = evaluate(agent, eval_env, 5, seed=10_000 + step)
+            if score > best:
+                best, best_step = score, step
+            if score >= threshold:
+                break
+    return best, best_step
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_pendulum_learns(seed):
+    best, step = train_pendulum(seed)
+    print(f"seed {seed}: eval return {best:.1f} at step {step}")
+    assert best >= -250.0, f"seed {seed}: best deterministic eval return {best:.1f} < -250 within 15k steps"
