@@ -17,6 +17,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import asdict, dataclass
+from typing import Literal
 
 import numpy as np
 import torch
@@ -57,7 +58,7 @@ class SACConfig:
     """Update actor and alpha every N critic updates (DrQ/SAC-AE use 2)."""
     target_update_every: int = 1
     """Polyak-update the targets every N critic updates (SAC-AE uses 2)."""
-    encoder: str = "compact"
+    encoder: Literal["compact", "drq"] = "compact"
     """Pixel encoder preset: "compact" (SAC paper, CPUs) or "drq" (DrQ-v2, GPUs)."""
     encoder_filters: int | None = None
     """Filters per conv layer; None keeps the preset's (compact 4, drq 32)."""
