@@ -1,0 +1,639 @@
+"""Proximal Policy Optimisation (Schulman et al. 2017), clipped objective, GAE, vector envs; state or pixels.
+
+The baseline against SAC, written after CleanRL's ppo_continuous_action.py:
+a diagonal Gaussian policy with a state-independent log-std, a separate value
+MLP (64x64 tanh, orthogonal init) for state; for pixels the SAC encoder
+(`ObservationEncoder`: conv net on obs/255 - 0.5, proprio appended) is shared
+by policy and value and trained by both losses. Actions are sampled unbounded
+and clipped to [-1, 1] only when sent to the env; the rollout keeps the
+unclipped sample, whose log-probability is the one the ratio needs.
+
+One iteration reads top to bottom:
+    collect   -> num_steps x num_envs transitions with log pi_old(a|s), V_old(s)
+    compute_gae
+        delta_t = r_t + gamma (1 - term_t) V(s_{t+1}) - V(s_t)
+        A_t     = delta_t + gamma lambda (1 - done_t) A_{t+1},     R_t = A_t + V(s_t)
+    update    -> update_epochs passes over num_minibatches shuffled minibatches of
+        L = clipped_surrogate_loss - ent_coef H[pi] + vf_coef value_loss
+
+Episode ends, and the autoreset modes of Gymnasium 1.x vector envs
+-------------------------------------------------------------------
+A termination (the task ended) never bootstraps. A truncation (time limit)
+bootstraps from V(s_final), the value of the observation the episode really
+ended in -- not of the next episode's first observation. `collect` therefore
+records, per step, `final_values[t] = V(s_final)` where the step truncated.
+
+Gymnasium 1.4's vector envs default to AutoresetMode.NEXT_STEP: the step that
+ends an episode returns its final observation, and the *next* `step` call
+ignores its action, resets, and returns (reset obs, reward 0, not done) -- a
+dummy transition that must not be trained on. `collect` accepts every mode:
+    SAME_STEP  (what `make_vector_env` builds): the returned obs is already the
+               reset obs; the final one is `info["final_obs"][i]`.
+    NEXT_STEP / DISABLED: the returned obs is the final obs; `collect` at once
+               resets the finished sub-envs with `reset(options={"reset_mask": done})`,
+               so the dummy step never happens.
+Either way every rollout row is a real transition and each episode's final
+observation is seen exactly once, for its bootstrap value.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode
+from torch import nn
+
+from dexsac.agents.networks import ObservationEncoder
+
+
+@dataclass
+class PPOConfig:
+    """PPO hyperparameters; defaults are CleanRL's ppo_continuous_action.py unless noted."""
+
+    num_envs: int = 1
+    """Parallel envs. 1 (CleanRL) suits a 2-core machine: workers + torch threads must not exceed the cores."""
+    vector_env: Literal["auto", "sync", "async"] = "auto"
+    """Vector env: "sync" steps envs in-process, "async" one worker process each; "auto" picks async only
+    when num_envs > 1 and num_envs + torch threads <= CPU cores."""
+    num_steps: int = 2048
+    """Rollout length per env; a rollout holds num_envs * num_steps transitions."""
+    gamma: float = 0.99
+    """Discount factor (also of the return that reward normalisation tracks)."""
+    gae_lambda: float = 0.95
+    """GAE lambda: 0 is the one-step TD advantage, 1 the Monte-Carlo advantage."""
+    lr: float = 3e-4
+    """Adam learning rate (of policy, value and, for pixels, the shared encoder)."""
+    anneal_lr: bool = True
+    """Anneal lr linearly to 0 over training; needs `progress` passed to `PPO.update`."""
+    update_epochs: int = 10
+    """Passes over each rollout."""
+    num_minibatches: int = 32
+    """Minibatches per pass; minibatch size is num_envs * num_steps / num_minibatches."""
+    norm_adv: bool = True
+    """Normalise advantages to zero mean, unit std within each minibatch."""
+    clip_coef: float = 0.2
+    """Surrogate clip range epsilon: the ratio pi/pi_old is clipped to [1 - eps, 1 + eps]."""
+    clip_vloss: bool = True
+    """Clip the value update around the rollout's values by clip_coef (CleanRL's default)."""
+    ent_coef: float = 0.0
+    """Entropy bonus coefficient."""
+    vf_coef: float = 0.5
+    """Value loss coefficient."""
+    max_grad_norm: float = 0.5
+    """Global gradient-norm clip."""
+    target_kl: float | None = None
+    """Stop the epochs of an update early once the approximate KL exceeds this; None never stops."""
+    normalize_obs: bool = True
+    """Running mean/std normalisation (clipped to +-10) of state obs and of pixel obs' proprio; frozen in act()."""
+    normalize_reward: bool = True
+    """Divide rewards by a running std of the discounted return, then clip to +-10 (CleanRL's NormalizeReward)."""
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    """Hidden widths (tanh) of the policy-mean MLP and of the value MLP."""
+    init_log_std: float = 0.0
+    """Initial log-std of the Gaussian policy (a learned, state-independent parameter)."""
+    encoder: str = "compact"
+    """Pixel encoder preset from networks.py: "compact" (SAC paper, CPUs) or "drq" (DrQ-v2, GPUs)."""
+    feature_dim: int = 50
+    """Width of the encoder's Linear-LayerNorm-tanh projection; 0 feeds raw conv features."""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.num_steps
+
+
+# ----------------------------------------------------------------------------- small pure pieces
+
+
+class RunningMeanStd(nn.Module):
+    """Running mean and (population) variance over batches, merged exactly (Chan et al.'s parallel rule).
+
+    Buffers, not parameters: they travel in state_dict and are never trained.
+    Before the first update it normalises nothing (mean 0, var 1).
+    """
+
+    def __init__(self, shape: tuple[int, ...] = (), epsilon: float = 1e-8, clip: float = 10.0):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(shape, dtype=torch.float64))
+        self.register_buffer("var", torch.ones(shape, dtype=torch.float64))
+        self.register_buffer("count", torch.zeros((), dtype=torch.float64))
+        self.epsilon = epsilon
+        self.clip = clip
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        """Fold in a batch (B, *shape)."""
+        x = x.to(torch.float64).reshape(-1, *self.mean.shape)
+        batch_count = x.shape[0]
+        batch_mean = x.mean(0)
+        batch_var = x.var(0, unbiased=False)
+        total = self.count + batch_count
+        delta = batch_mean - self.mean
+        m2 = self.var * self.count + batch_var * batch_count + delta.pow(2) * self.count * batch_count / total
+        self.mean += delta * batch_count / total
+        self.var.copy_(m2 / total)
+        self.count.copy_(total)
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        std = (self.var + self.epsilon).sqrt()
+        return ((x - self.mean.to(x.dtype)) / std.to(x.dtype)).clamp(-self.clip, self.clip)
+
+
+def compute_gae(
+    rewards: torch.Tensor,
+    values: torch.Tensor,
+    terminateds: torch.Tensor,
+    truncateds: torch.Tensor,
+    final_values: torch.Tensor,
+    next_value: torch.Tensor,
+    gamma: float = 0.99,
+    lam: float = 0.95,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Generalised advantage estimates and their returns, for (T, N) rollouts.
+
+    rewards[t], terminateds[t], truncateds[t] belong to the step taken from the state
+    whose value is values[t]. final_values[t] is V(final obs) where truncateds[t]
+    (ignored elsewhere); next_value (N,) is V of the obs after the last step.
+
+        V(s_{t+1}) = final_values[t] if the episode ended at t, values[t+1] else (next_value at t = T-1)
+        delta_t    = r_t + gamma (1 - term_t) V(s_{t+1}) - V(s_t)      termination: no bootstrap
+        A_t        = delta_t + gamma lambda (1 - done_t) A_{t+1}     done = term or trunc: no leak across episodes
+        R_t        = A_t + V(s_t)
+    """
+    rewards, values, final_values = (torch.as_tensor(x, dtype=torch.float32) for x in (rewards, values, final_values))
+    terminated = torch.as_tensor(terminateds).float()
+    truncated = torch.as_tensor(truncateds).float()
+    next_value = torch.as_tensor(next_value, dtype=torch.float32)
+    done = torch.maximum(terminated, truncated)
+
+    following_values = torch.cat([values[1:], next_value.unsqueeze(0)], dim=0)
+    following_values = torch.where(done.bool(), final_values, following_values)
+    deltas = rewards + gamma * (1.0 - terminated) * following_values - values
+
+    advantages = torch.zeros_like(rewards)
+    last = torch.zeros_like(next_value)
+    for t in reversed(range(rewards.shape[0])):
+        last = deltas[t] + gamma * lam * (1.0 - done[t]) * last
+        advantages[t] = last
+    return advantages, advantages + values
+
+
+def clipped_surrogate_loss(
+    new_log_prob: torch.Tensor, old_log_prob: torch.Tensor, advantages: torch.Tensor, clip_coef: float
+) -> torch.Tensor:
+    """L^CLIP as a loss: E[max(-A r, -A clip(r, 1 - eps, 1 + eps))], r = pi(a|s) / pi_old(a|s).
+
+    The max of the negated terms is the pessimistic (min) objective: once the ratio has
+    moved past the clip in the advantage's favour, the clipped term wins and its gradient is zero.
+    """
+    ratio = (new_log_prob - old_log_prob).exp()
+    unclipped = -advantages * ratio
+    clipped = -advantages * ratio.clamp(1.0 - clip_coef, 1.0 + clip_coef)
+    return torch.max(unclipped, clipped).mean()
+
+
+def value_loss(
+    new_values: torch.Tensor, old_values: torch.Tensor, returns: torch.Tensor, clip_coef: float | None = None
+) -> torch.Tensor:
+    """0.5 E[(V - R)^2]; with clip_coef, 0.5 E[max((V - R)^2, (V_old + clip(V - V_old, -eps, eps) - R)^2)]."""
+    unclipped = (new_values - returns).pow(2)
+    if clip_coef is None:
+        return 0.5 * unclipped.mean()
+    clipped_values = old_values + (new_values - old_values).clamp(-clip_coef, clip_coef)
+    return 0.5 * torch.max(unclipped, (clipped_values - returns).pow(2)).mean()
+
+
+def explained_variance(predicted: torch.Tensor, target: torch.Tensor) -> float:
+    """1 - Var[target - predicted] / Var[target]: 1 is perfect, 0 no better than a constant, nan if target is constant."""
+    var_target = target.var(unbiased=False)
+    if var_target == 0:
+        return float("nan")
+    return float(1.0 - (target - predicted).var(unbiased=False) / var_target)
+
+
+# ----------------------------------------------------------------------------- networks
+
+
+def tanh_mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int, out_std: float) -> nn.Sequential:
+    """CleanRL's PPO MLP: Linear -> tanh blocks, orthogonal weights (gain sqrt 2, output gain out_std), zero biases.
+
+    Not networks.mlp: PPO's small-output-gain orthogonal init and tanh are part of why its defaults work.
+    """
+    layers: list[nn.Module] = []
+    for width in hidden:
+        layers += [_orthogonal(nn.Linear(in_dim, width), math.sqrt(2.0)), nn.Tanh()]
+        in_dim = width
+    layers.append(_orthogonal(nn.Linear(in_dim, out_dim), out_std))
+    return nn.Sequential(*layers)
+
+
+def _orthogonal(layer: nn.Linear, gain: float) -> nn.Linear:
+    nn.init.orthogonal_(layer.weight, gain)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+class ActorCritic(nn.Module):
+    """Encoder (flatten for state, shared CNN for pixels) -> Gaussian policy mean and value heads."""
+
+    def __init__(self, observation_space: spaces.Space, action_dim: int, cfg: PPOConfig):
+        super().__init__()
+        self.encoder = ObservationEncoder(observation_space, cfg.encoder, cfg.feature_dim)
+        features = self.encoder.out_dim
+        self.actor_mean = tanh_mlp(features, cfg.hidden_sizes, action_dim, out_std=0.01)
+        self.actor_log_std = nn.Parameter(torch.full((action_dim,), float(cfg.init_log_std)))
+        self.critic = tanh_mlp(features, cfg.hidden_sizes, 1, out_std=1.0)
+
+    def distribution(self, features: torch.Tensor) -> torch.distributions.Normal:
+        mean = self.actor_mean(features)
+        return torch.distributions.Normal(mean, self.actor_log_std.exp().expand_as(mean))
+
+    def value(self, obs) -> torch.Tensor:
+        return self.critic(self.encoder(obs)).squeeze(-1)
+
+    def forward(self, obs, action: torch.Tensor | None = None):
+        """(action, log pi(action|s), entropy, V(s)); samples the action when none is given."""
+        features = self.encoder(obs)
+        dist = self.distribution(features)
+        if action is None:
+            action = dist.sample()
+        return action, dist.log_prob(action).sum(-1), dist.entropy().sum(-1), self.critic(features).squeeze(-1)
+
+
+# ----------------------------------------------------------------------------- rollouts
+
+
+@dataclass
+class Rollout:
+    """num_steps x num_envs transitions, as `PPO.update` reads them. All tensors are (T, N, ...)."""
+
+    obs: torch.Tensor | dict[str, torch.Tensor]
+    """As the networks read them: normalised float state, or {"pixels": uint8 (C, H, W), "proprio"}."""
+    actions: torch.Tensor
+    """The UNCLIPPED Gaussian samples (the env received them clipped to [-1, 1])."""
+    log_probs: torch.Tensor
+    """log pi_old(action | obs) at collection."""
+    values: torch.Tensor
+    """V_old(obs) at collection."""
+    rewards: torch.Tensor
+    """Rewards as trained on (normalised when normalize_reward)."""
+    terminateds: torch.Tensor
+    """1.0 where the step ended its episode by termination."""
+    truncateds: torch.Tensor
+    """1.0 where the step ended its episode by a time limit (and did not terminate)."""
+    final_values: torch.Tensor
+    """V(final obs) where truncated, else 0."""
+    next_value: torch.Tensor
+    """(N,) V(obs after the last step): bootstraps the unfinished episodes."""
+
+    @property
+    def num_steps(self) -> int:
+        return self.actions.shape[0]
+
+
+def _take(obs, index):
+    """Rows `index` of a batched obs (array or dict of arrays)."""
+    if isinstance(obs, dict):
+        return {k: v[index] for k, v in obs.items()}
+    return obs[index]
+
+
+def _stack(observations: list):
+    """Unbatched observations -> one batched obs."""
+    if isinstance(observations[0], dict):
+        return {k: np.stack([o[k] for o in observations]) for k in observations[0]}
+    return np.stack(observations)
+
+
+def _flatten_steps(x, batch_size: int):
+    if isinstance(x, dict):
+        return {k: v.reshape(batch_size, *v.shape[2:]) for k, v in x.items()}
+    return x.reshape(batch_size, *x.shape[2:])
+
+
+# ----------------------------------------------------------------------------- the agent
+
+
+class PPO:
+    """The agent: `act` for one observation, `collect` a rollout from a vector env, `update` on it."""
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        config: PPOConfig | None = None,
+        device: str | torch.device = "cpu",
+    ):
+        if not isinstance(action_space, spaces.Box):
+            raise ValueError(f"PPO needs Box actions, got {type(action_space).__name__}")
+        if not (np.all(action_space.low == -1) and np.all(action_space.high == 1)):
+            raise ValueError("PPO expects actions rescaled to [-1, 1] (make_env does this)")
+        self.config = cfg = config or PPOConfig()
+        self.device = torch.device(device)
+        self.observation_space = observation_space
+        self.action_shape = action_space.shape
+        self.action_dim = int(math.prod(action_space.shape))
+
+        self.net = ActorCritic(observation_space, self.action_dim, cfg).to(self.device)
+        self.pixels = self.net.encoder.pixels
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.lr, eps=1e-5)  # CleanRL's eps
+
+        if self.pixels:
+            proprio = observation_space.spaces.get("proprio")
+            rms_shape = proprio.shape if proprio is not None else None
+        else:
+            rms_shape = observation_space.shape
+        self.obs_rms = RunningMeanStd(rms_shape).to(self.device) if cfg.normalize_obs and rms_shape else None
+        self.return_rms = RunningMeanStd(()) if cfg.normalize_reward else None
+        self.num_updates = 0
+        # Per-env episode bookkeeping of `collect`; like the env itself, not checkpointed.
+        self._discounted_return: np.ndarray | None = None
+        self._episode_return: np.ndarray | None = None
+        self._episode_length: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ observations
+
+    def _observe(self, obs, update_stats: bool = False):
+        """A batched env obs -> tensors as the networks read them (normalised; pixels channels-first).
+
+        With update_stats the observation normaliser first folds this batch in (collection only).
+        """
+        if self.pixels:
+            batch = {"pixels": torch.as_tensor(obs["pixels"], device=self.device).permute(0, 3, 1, 2).contiguous()}
+            if "proprio" in obs:
+                batch["proprio"] = self._normalize(torch.as_tensor(obs["proprio"], dtype=torch.float32), update_stats)
+            return batch
+        return self._normalize(torch.as_tensor(np.asarray(obs), dtype=torch.float32), update_stats)
+
+    def _normalize(self, x: torch.Tensor, update_stats: bool) -> torch.Tensor:
+        x = x.to(self.device)
+        if self.obs_rms is None:
+            return x
+        if update_stats:
+            self.obs_rms.update(x)
+        return self.obs_rms.normalize(x)
+
+    def _normalize_reward(self, reward: np.ndarray, done: np.ndarray) -> np.ndarray:
+        """r / std(G), G_t = gamma G_{t-1} + r_t restarted at episode starts; clipped to +-10."""
+        if self.return_rms is None:
+            return reward
+        self._discounted_return = self._discounted_return * self.config.gamma + reward
+        self.return_rms.update(torch.as_tensor(self._discounted_return))
+        scaled = reward / math.sqrt(float(self.return_rms.var) + self.return_rms.epsilon)
+        self._discounted_return[done] = 0.0
+        return np.clip(scaled, -self.return_rms.clip, self.return_rms.clip)
+
+    # ------------------------------------------------------------------ acting
+
+    @torch.inference_mode()
+    def act(self, obs, deterministic: bool = False) -> np.ndarray:
+        """Action in [-1, 1] for ONE unbatched observation (array, or dict of arrays); normalisers stay frozen."""
+        batch = self._observe(_take(obs, None) if isinstance(obs, dict) else np.asarray(obs)[None])
+        dist = self.net.distribution(self.net.encoder(batch))
+        action = dist.mean if deterministic else dist.sample()
+        return action[0].clamp(-1.0, 1.0).cpu().numpy().reshape(self.action_shape)
+
+    @torch.inference_mode()
+    def collect(self, envs: gym.vector.VectorEnv, obs, num_steps: int) -> tuple[Rollout, object, list[dict]]:
+        """Run `envs` for num_steps steps from their current obs `obs`.
+
+        Returns the rollout, the obs to continue from, and one dict per finished episode:
+        {"return", "length"} (raw rewards), plus "is_success" where the env reports it.
+        """
+        n = envs.num_envs
+        mode = AutoresetMode(envs.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP))
+        if self._episode_return is None or len(self._episode_return) != n:
+            self._discounted_return = np.zeros(n)
+            self._episode_return = np.zeros(n)
+            self._episode_length = np.zeros(n, dtype=np.int64)
+        steps: list[dict] = []
+        episodes: list[dict] = []
+        for _ in range(num_steps):
+            net_obs = self._observe(obs, update_stats=True)
+            action, log_prob, _, value = self.net(net_obs)
+            next_obs, reward, terminated, truncated, info = envs.step(action.clamp(-1.0, 1.0).cpu().numpy())
+            reward = np.asarray(reward, dtype=np.float64)
+            done = terminated | truncated
+            truncated = truncated & ~terminated  # a step that does both ends the task: no bootstrap
+
+            self._episode_return += reward
+            self._episode_length += 1
+            final_values = torch.zeros(n, device=self.device)
+            if done.any():
+                ended = np.flatnonzero(done)
+                if mode == AutoresetMode.SAME_STEP:
+                    final_obs = _stack([info["final_obs"][i] for i in ended])
+                    final_info = info.get("final_info", {})
+                else:
+                    final_obs = _take(next_obs, ended)
+                    final_info = info
+                    next_obs, _ = envs.reset(options={"reset_mask": done.copy()})
+                bootstrap = truncated[ended]
+                if bootstrap.any():
+                    values = self.net.value(self._observe(_take(final_obs, np.flatnonzero(bootstrap))))
+                    final_values[torch.as_tensor(ended[bootstrap], device=self.device)] = values
+                for i in ended:
+                    episode = {"return": float(self._episode_return[i]), "length": int(self._episode_length[i])}
+                    if "is_success" in final_info and final_info.get("_is_success", np.ones(n, bool))[i]:
+                        episode["is_success"] = bool(final_info["is_success"][i])
+                    episodes.append(episode)
+                self._episode_return[done] = 0.0
+                self._episode_length[done] = 0
+            reward = self._normalize_reward(reward, done)
+
+            steps.append(
+                dict(
+                    obs=net_obs,
+                    actions=action,
+                    log_probs=log_prob,
+                    values=value,
+                    rewards=torch.as_tensor(reward, dtype=torch.float32, device=self.device),
+                    terminateds=torch.as_tensor(terminated, dtype=torch.float32, device=self.device),
+                    truncateds=torch.as_tensor(truncated, dtype=torch.float32, device=self.device),
+                    final_values=final_values,
+                )
+            )
+            obs = next_obs
+
+        def stack(key):
+            if isinstance(steps[0][key], dict):
+                return {k: torch.stack([s[key][k] for s in steps]) for k in steps[0][key]}
+            return torch.stack([s[key] for s in steps])
+
+        next_value = self.net.value(self._observe(obs))
+        rollout = Rollout(**{key: stack(key) for key in steps[0]}, next_value=next_value)
+        return rollout, obs, episodes
+
+    # ------------------------------------------------------------------ learning
+
+    def update(self, rollout: Rollout, progress: float | None = None) -> dict[str, float]:
+        """update_epochs passes of minibatch Adam steps on one rollout.
+
+        progress: the fraction of training done before this rollout was collected; with
+        anneal_lr the learning rate is lr * (1 - progress) (CleanRL's schedule). None keeps it.
+        """
+        cfg = self.config
+        if cfg.anneal_lr and progress is not None:
+            for group in self.optimizer.param_groups:
+                group["lr"] = cfg.lr * (1.0 - float(progress))
+
+        advantages, returns = compute_gae(
+            rollout.rewards,
+            rollout.values,
+            rollout.terminateds,
+            rollout.truncateds,
+            rollout.final_values,
+            rollout.next_value,
+            cfg.gamma,
+            cfg.gae_lambda,
+        )
+        batch_size = rollout.actions.shape[0] * rollout.actions.shape[1]
+        obs = _flatten_steps(rollout.obs, batch_size)
+        actions, old_log_probs, old_values, advantages, returns = (
+            _flatten_steps(x, batch_size)
+            for x in (rollout.actions, rollout.log_probs, rollout.values, advantages, returns)
+        )
+
+        totals = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clip_fraction": 0.0}
+        num_minibatches = min(cfg.num_minibatches, batch_size)
+        count = 0
+        for _ in range(cfg.update_epochs):
+            epoch_kl = 0.0
+            for index in torch.randperm(batch_size, device=self.device).tensor_split(num_minibatches):
+                _, new_log_prob, entropy, new_value = self.net(_take(obs, index), actions[index])
+                log_ratio = new_log_prob - old_log_probs[index]
+                with torch.no_grad():
+                    # k3 estimator of KL(pi_old || pi): E[(r - 1) - log r] >= 0, low variance.
+                    approx_kl = ((log_ratio.exp() - 1.0) - log_ratio).mean().item()
+                    clip_fraction = ((log_ratio.exp() - 1.0).abs() > cfg.clip_coef).float().mean().item()
+
+                mb_advantages = advantages[index]
+                if cfg.norm_adv and len(index) > 1:
+                    mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)
+
+                pg_loss = clipped_surrogate_loss(new_log_prob, old_log_probs[index], mb_advantages, cfg.clip_coef)
+                v_loss = value_loss(
+                    new_value, old_values[index], returns[index], cfg.clip_coef if cfg.clip_vloss else None
+                )
+                entropy_mean = entropy.mean()
+                loss = pg_loss - cfg.ent_coef * entropy_mean + cfg.vf_coef * v_loss
+
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                nn.utils.clip_grad_norm_(self.net.parameters(), cfg.max_grad_norm)
+                self.optimizer.step()
+
+                for name, value in (
+                    ("policy_loss", pg_loss.item()),
+                    ("value_loss", v_loss.item()),
+                    ("entropy", entropy_mean.item()),
+                    ("approx_kl", approx_kl),
+                    ("clip_fraction", clip_fraction),
+                ):
+                    totals[name] += value
+                count += 1
+                epoch_kl += approx_kl / num_minibatches
+            if cfg.target_kl is not None and epoch_kl > cfg.target_kl:
+                break
+
+        self.num_updates += 1
+        metrics = {name: total / count for name, total in totals.items()}  # means over all minibatch steps
+        metrics["explained_variance"] = explained_variance(old_values, returns)
+        metrics["lr"] = self.optimizer.param_groups[0]["lr"]
+        return metrics
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def state_dict(self) -> dict:
+        return {
+            "config": self.config.to_dict(),
+            "net": self.net.state_dict(),
+            "obs_rms": self.obs_rms.state_dict() if self.obs_rms is not None else None,
+            "return_rms": self.return_rms.state_dict() if self.return_rms is not None else None,
+            "optimizer": self.optimizer.state_dict(),
+            "num_updates": self.num_updates,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.net.load_state_dict(state["net"])
+        for name in ("obs_rms", "return_rms"):
+            module = getattr(self, name)
+            if (module is None) != (state[name] is None):
+                raise ValueError(f"checkpoint and agent disagree on {name} (normalize_obs / normalize_reward)")
+            if module is not None:
+                module.load_state_dict(state[name])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.num_updates = int(state["num_updates"])
+
+
+# ----------------------------------------------------------------------------- vector envs and a minimal driver
+
+
+def resolve_vector_env(config: PPOConfig, torch_threads: int | None = None) -> Literal["sync", "async"]:
+    """"auto" -> async only where every env gets its own core next to the torch threads."""
+    if config.vector_env != "auto":
+        return config.vector_env
+    threads = torch.get_num_threads() if torch_threads is None else torch_threads
+    fits = config.num_envs + threads <= (os.cpu_count() or 1)
+    return "async" if config.num_envs > 1 and fits else "sync"
+
+
+def make_vector_env(
+    env_id: str, obs: str = "state", config: PPOConfig | None = None, torch_threads: int | None = None, **env_kwargs
+) -> gym.vector.VectorEnv:
+    """config.num_envs copies of `make_env(env_id, obs, **env_kwargs)`, autoreset in SAME_STEP mode."""
+    from dexsac.envs import make_env  # here, not at the top: agents do not need the envs package to import
+
+    config = config or PPOConfig()
+    if config.vector_env not in ("auto", "sync", "async"):
+        raise ValueError(f"unknown vector_env {config.vector_env!r}; choose auto, sync or async")
+    fns = [functools.partial(make_env, env_id, obs, **env_kwargs) for _ in range(config.num_envs)]
+    cls = gym.vector.AsyncVectorEnv if resolve_vector_env(config, torch_threads) == "async" else gym.vector.SyncVectorEnv
+    return cls(fns, autoreset_mode=AutoresetMode.SAME_STEP)
+
+
+def train_ppo_minimal(
+    env_id: str,
+    total_steps: int,
+    seed: int = 0,
+    config: PPOConfig | None = None,
+    *,
+    obs: str = "state",
+    device: str = "cpu",
+    callback: Callable[[PPO, int, dict, list], bool | None] | None = None,
+) -> PPO:
+    """Train PPO for about total_steps env steps (whole rollouts, at least one); returns the agent.
+
+    callback(agent, env_steps, metrics, episodes) runs after every update; returning True stops early.
+    The real driver (metrics.csv, evaluation, checkpoints) is dexsac/train.py's. Example:
+
+        agent = train_ppo_minimal("InvertedPendulum-v5", 50_000, seed=0)
+        env = make_env("InvertedPendulum-v5"); o, _ = env.reset(seed=1)
+        o, r, term, trunc, info = env.step(agent.act(o, deterministic=True))
+    """
+    config = config or PPOConfig()
+    torch.manual_seed(seed)
+    envs = make_vector_env(env_id, obs, config)
+    try:
+        agent = PPO(envs.single_observation_space, envs.single_action_space, config, device)
+        next_obs, _ = envs.reset(seed=seed)
+        iterations = max(1, total_steps // config.batch_size)
+        for iteration in range(iterations):
+            rollout, next_obs, episodes = agent.collect(envs, next_obs, config.num_steps)
+            metrics = agent.update(rollout, progress=iteration / iterations)
+            if callback is not None and callback(agent, (iteration + 1) * config.batch_size, metrics, episodes):
+                break
+    finally:
+        envs.close()
+    return agent
