@@ -242,48 +242,60 @@ class ReplayBuffer:
     # ------------------------------------------------------------------ checkpoints
 
     def state_dict(self) -> dict[str, np.ndarray]:
-        """The filled slots, oldest first, as numpy arrays (ready for np.savez)."""
-        order = (self.pos - self.size + np.arange(self.size)) % self.capacity
+        """The filled slots as numpy arrays (ready for np.savez), plus where the circular order starts.
+
+        The arrays are views, not copies: a checkpoint of a buffer that fills most
+        of memory must not need that memory twice.
+        """
+        n = self.size
         state = {
-            "actions": self.actions[order],
-            "rewards": self.rewards[order],
-            "terminated": self.terminated[order],
-            "has_next": self.has_next[order],
-            "step_in_episode": self.step_in_episode[order],
+            "actions": self.actions[:n],
+            "rewards": self.rewards[:n],
+            "terminated": self.terminated[:n],
+            "has_next": self.has_next[:n],
+            "step_in_episode": self.step_in_episode[:n],
+            "oldest": np.array((self.pos - n) % self.capacity if n == self.capacity else 0),
             "episode_open": np.array(self._episode_open),
             "frame_stack": np.array(self.frame_stack),
         }
         if self.frames is not None:
-            state["frames"] = self.frames[order]
+            state["frames"] = self.frames[:n]
         if self.vectors is not None:
-            state["vectors"] = self.vectors[order]
+            state["vectors"] = self.vectors[:n]
         return state
 
     def load_state_dict(self, state) -> None:
         """Restore from `state_dict()` (or the np.load of its savez); keeps the newest `capacity` slots."""
+        state = {key: np.asarray(state[key]) for key in state.keys()}  # an NpzFile re-reads on every access
         if int(state["frame_stack"]) != self.frame_stack:
             raise ValueError(f"checkpoint has frame_stack={int(state['frame_stack'])}, buffer has {self.frame_stack}")
+        saved = len(state["has_next"])
         for key, array in (("frames", self.frames), ("vectors", self.vectors)):
             if (array is None) != (key not in state):
                 raise ValueError(f"checkpoint and buffer disagree on whether observations have {key}")
             if array is not None and tuple(state[key].shape[1:]) != array.shape[1:]:
                 raise ValueError(f"checkpoint {key} have shape {state[key].shape[1:]}, buffer {array.shape[1:]}")
-        has_next = np.asarray(state["has_next"])
-        keep = min(len(has_next), self.capacity)
-        start = len(has_next) - keep
-        has_next = has_next[start:].copy()
-        has_next[-1] = False  # the newest slot's next observation was never stored
-        self.has_next[:] = False
-        self.has_next[:keep] = has_next
-        self.actions[:keep] = state["actions"][start:]
-        self.rewards[:keep] = state["rewards"][start:]
-        self.terminated[:keep] = state["terminated"][start:]
-        self.step_in_episode[:keep] = state["step_in_episode"][start:]
-        if self.frames is not None:
-            self.frames[:keep] = state["frames"][start:]
-        if self.vectors is not None:
-            self.vectors[:keep] = state["vectors"][start:]
+            if array is not None and len(state[key]) != saved:
+                raise ValueError(f"checkpoint {key} hold {len(state[key])} slots, has_next {saved}")
+        keep = min(saved, self.capacity)
+        # Oldest first, then only the newest `keep`: restored slots 0 .. keep-1 in chronological order.
+        order = (int(state["oldest"]) + np.arange(saved - keep, saved)) % max(saved, 1)
+        targets = [
+            (self.has_next, "has_next"),
+            (self.actions, "actions"),
+            (self.rewards, "rewards"),
+            (self.terminated, "terminated"),
+            (self.step_in_episode, "step_in_episode"),
+            (self.frames, "frames"),
+            (self.vectors, "vectors"),
+        ]
+        for array, key in targets:
+            if array is not None:
+                np.take(state[key], order, axis=0, out=array[:keep], mode="clip")  # "clip": unbuffered, no copy
+        self.has_next[keep:] = False
+        if keep:
+            self.has_next[keep - 1] = False  # the newest slot's next observation was never stored
         self.size = keep
         self.pos = keep % self.capacity
-        self.num_transitions = int(has_next.sum())
-        self._episode_open = bool(state["episode_open"])
+        self.num_transitions = int(self.has_next[:keep].sum())
+        self._episode_open = bool(state["episode_open"]) and keep > 0

@@ -191,6 +191,7 @@ def test_state_dict_round_trip(tmp_path):
     space = pixel_space(2)
     buffer = ReplayBuffer(space, ACTION_SPACE, capacity=40, frame_stack=2)
     fill(buffer, [7, 9, 5, 8, 6, 4])  # wraps
+    assert np.shares_memory(buffer.state_dict()["frames"], buffer.frames)  # a checkpoint copies nothing
     np.savez(tmp_path / "replay.npz", **buffer.state_dict())
     restored = ReplayBuffer(space, ACTION_SPACE, capacity=40, frame_stack=2)
     with np.load(tmp_path / "replay.npz") as saved:
