@@ -15,6 +15,7 @@ from dexsac.agents.networks import (
     Actor,
     CompactEncoder,
     DrQEncoder,
+    MaxPool2x2,
     TwinQ,
     random_shift,
     tanh_gaussian_log_prob,
@@ -110,6 +111,17 @@ def test_random_shift_keeps_shape_and_shifts_by_at_most_pad():
         crops = [img[:, dy : dy + 10, dx : dx + 10] for dy in range(2 * pad + 1) for dx in range(2 * pad + 1)]
         assert any(torch.equal(c, shifted) for c in crops)
     assert not all(torch.equal(a, b) for a, b in zip(random_shift(images, pad), images))
+
+
+@pytest.mark.parametrize("side", [8, 9])
+def test_fast_max_pool_equals_max_pool2d(side):
+    x = torch.randn(3, 4, side, side)
+    with torch.no_grad():
+        for layout in (x, x.contiguous(memory_format=torch.channels_last)):
+            torch.testing.assert_close(MaxPool2x2()(layout), torch.nn.functional.max_pool2d(x, 2), rtol=0, atol=0)
+    x.requires_grad_(True)
+    MaxPool2x2()(x).sum().backward()
+    assert x.grad.sum() == 3 * 4 * (side // 2) ** 2  # one winner per window
 
 
 def test_encoder_presets_output_sizes():

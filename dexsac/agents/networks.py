@@ -55,6 +55,25 @@ def random_shift(pixels: torch.Tensor, pad: int = 4, generator: torch.Generator 
     return pixels.reshape(b, c, h * w).gather(2, flat_index).view(b, c, h, w)
 
 
+class MaxPool2x2(nn.Module):
+    """2x2 max-pool, stride 2 (odd edges dropped), as nn.MaxPool2d(2) computes it.
+
+    Without autograd it takes the maximum of four strided views: PyTorch's CPU
+    pooling kernel vectorises over channels and is several times slower on the
+    few channels of a compact encoder. With autograd it is nn.MaxPool2d, whose
+    backward is cheap.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if torch.is_grad_enabled() and x.requires_grad:
+            return F.max_pool2d(x, 2)
+        h, w = x.shape[-2] // 2 * 2, x.shape[-1] // 2 * 2
+        x = x[..., :h, :w]
+        return torch.maximum(
+            torch.maximum(x[..., 0::2, 0::2], x[..., 1::2, 0::2]), torch.maximum(x[..., 0::2, 1::2], x[..., 1::2, 1::2])
+        )
+
+
 class CompactEncoder(nn.Module):
     """The SAC paper's image encoder, sized for CPUs: two 3x3 SAME convs, each followed by 2x2 max-pool.
 
@@ -66,10 +85,10 @@ class CompactEncoder(nn.Module):
         # max-pool before ReLU: the same function (ReLU is monotonic), with a quarter of the ReLU work.
         self.convs = nn.Sequential(
             nn.Conv2d(in_channels, filters, 3, padding=1),
-            nn.MaxPool2d(2),
+            MaxPool2x2(),
             nn.ReLU(),
             nn.Conv2d(filters, filters, 3, padding=1),
-            nn.MaxPool2d(2),
+            MaxPool2x2(),
             nn.ReLU(),
             nn.Flatten(),
         )
