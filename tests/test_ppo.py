@@ -347,3 +347,15 @@ def test_ppo_solves_inverted_pendulum_within_100k_steps(seed):
     eval_env.close()
     print(f"seed {seed}: (steps, eval return) {history}")
     assert history[-1][1] >= 950.0, f"seed {seed} did not reach 950 in 100k steps: {history}"
+
+
+def test_train_ppo_minimal_runs_whole_rollouts_and_stops_on_request():
+    calls = []
+
+    def stop_after_two(agent, steps, metrics, episodes):
+        calls.append(steps)
+        return len(calls) == 2
+
+    config = PPOConfig(**{**SMALL, "num_steps": 16})
+    agent = train_ppo_minimal("Pendulum-v1", 1_000, seed=0, config=config, callback=stop_after_two)
+    assert calls == [16, 32] and agent.num_updates == 2

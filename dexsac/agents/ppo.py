@@ -404,7 +404,7 @@ class PPO:
         action = dist.mean if deterministic else dist.sample()
         return action[0].clamp(-1.0, 1.0).cpu().numpy().reshape(self.action_shape)
 
-    @torch.inference_mode()
+    @torch.no_grad()  # not inference_mode: the rollout's tensors are inputs to autograd in `update`
     def collect(self, envs: gym.vector.VectorEnv, obs, num_steps: int) -> tuple[Rollout, object, list[dict]]:
         """Run `envs` for num_steps steps from their current obs `obs`.
 
