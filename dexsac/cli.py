@@ -17,6 +17,7 @@ import sys
 import textwrap
 import types
 import typing
+import warnings
 from pathlib import Path
 
 ALGO_PREFIX = "algo:"  # argparse dest of algorithm settings, kept apart from TrainConfig's
@@ -197,6 +198,9 @@ def main(argv: list[str] | None = None) -> int:
     from dexsac.errors import DexsacError
     from dexsac.replay import BufferTooLargeError
 
+    # Gymnasium notes on every Pendulum run and on make_env's render probe, in yellow: noise here.
+    warnings.filterwarnings("ignore", message=r".*precision lowered by casting to float32")
+    warnings.filterwarnings("ignore", message=r".*initialised with render_mode=.* not in the possible render_modes")
     try:
         args = build_parser().parse_args(argv)
         COMMANDS[args.command](args)

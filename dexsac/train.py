@@ -42,6 +42,7 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
+import torch._dynamo  # noqa: F401 - see below
 from tqdm import tqdm
 
 from dexsac.agents.sac import SAC, SACConfig
@@ -50,6 +51,10 @@ from dexsac.errors import DexsacError
 from dexsac.evaluate import evaluate
 from dexsac.replay import ReplayBuffer
 from dexsac.video import VideoWriter, video_fps
+
+# torch imports torch._dynamo (and with it triton) lazily, when the first optimiser is built.
+# Importing triton after Mesa's EGL has been loaded for rendering segfaults (conflicting
+# LLVM / libstdc++; FACTS: import order matters), so it is imported here, before any env renders.
 
 # Independent random streams derived from the one run seed (SeedSequence keeps them uncorrelated,
 # so run seed 1 never replays run seed 0's episodes shifted by one).
@@ -690,7 +695,10 @@ def _sac_loop(run: Run, agent: SAC, config: SACConfig, start: dict | None) -> No
     """Off-policy loop: random actions for learning_starts steps, then act, store, update every step."""
     cfg, env = run.cfg, run.env
     loop_state = (start or {}).get("trainer", {}).get("loop", {})
-    capacity = loop_state.get("buffer_capacity", min(config.buffer_size, cfg.steps))
+    # As long as the run, at most: a 1e6-slot pixel buffer for a short run would not fit in memory.
+    # A resumed run with more --steps gets a longer buffer. (Each episode's final observation takes
+    # a slot of its own, so a buffer this long drops the first few transitions near the end.)
+    capacity = min(config.buffer_size, cfg.steps)
     buffer = ReplayBuffer(
         env.observation_space, env.action_space, capacity, frame_stack=cfg.frame_stack if cfg.obs == "pixels" else 1
     )
@@ -704,7 +712,6 @@ def _sac_loop(run: Run, agent: SAC, config: SACConfig, start: dict | None) -> No
 
     run.loop_state = lambda: {
         "buffer": buffer,
-        "buffer_capacity": capacity,
         "sampling_rng": sampling_rng.bit_generator.state,
         "action_rng": env.action_space.np_random.bit_generator.state,
         "update_debt": update_debt,
