@@ -6,7 +6,6 @@ import csv
 import json
 import shutil
 
-import numpy as np
 import pytest
 
 from dexsac.agents.sac import SACConfig
@@ -145,4 +144,4 @@ def test_bad_settings_are_value_errors(tmp_path):
     for bad in ({"steps": 0}, {"steps": -3}, {"eval_every": 0}, {"video_every": -1}, {"seed": -1}):
         with pytest.raises(ValueError):
             tiny(tmp_path / "x", **bad)[0].validate()
-    assert not np.any([p.exists() for p in tmp_path.iterdir()])
+    assert not list(tmp_path.iterdir())  # validation comes before anything is written
