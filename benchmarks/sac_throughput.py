@@ -87,8 +87,9 @@ def compare_with_sb3(updates: int, warmup: int) -> None:
         def step(self, action):
             return self.observation_space.sample(), 0.0, False, False, {}
 
-    model = SB3SAC("MlpPolicy", RandomStateEnv(), batch_size=256, learning_starts=0, device="cpu", verbose=0)
-    model.learn(total_timesteps=2_000)  # fills its buffer
+    # learning_starts = total steps: learn() only fills the buffer (and sets up SB3's logger).
+    model = SB3SAC("MlpPolicy", RandomStateEnv(), batch_size=256, learning_starts=2_000, device="cpu", verbose=0)
+    model.learn(total_timesteps=2_000)
     model.train(gradient_steps=warmup, batch_size=256)
     start = time.perf_counter()
     model.train(gradient_steps=updates, batch_size=256)
