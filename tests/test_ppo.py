@@ -285,7 +285,7 @@ def test_one_update_on_a_tiny_rollout_gives_finite_metrics(pixels):
     assert metrics["lr"] == pytest.approx(1.5e-4)
     assert any(not torch.equal(b, p) for b, p in zip(before, agent.net.parameters()))
     if pixels:  # the shared encoder is trained
-        assert agent.net.encoder.conv.convs[0].weight.grad is not None
+        assert all(p.grad is not None for p in agent.net.encoder.parameters())
 
 
 def test_state_dict_round_trip_gives_identical_deterministic_actions():

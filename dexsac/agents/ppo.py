@@ -215,7 +215,7 @@ def value_loss(
 
 
 def explained_variance(predicted: torch.Tensor, target: torch.Tensor) -> float:
-    """1 - Var[target - predicted] / Var[target]: 1 is perfect, 0 no better than a constant, nan if target is constant."""
+    """1 - Var[target - predicted] / Var[target]: 1 is perfect, 0 no better than a constant; nan for a constant target."""
     var_target = target.var(unbiased=False)
     if var_target == 0:
         return float("nan")
@@ -599,7 +599,8 @@ def make_vector_env(
     if config.vector_env not in ("auto", "sync", "async"):
         raise ValueError(f"unknown vector_env {config.vector_env!r}; choose auto, sync or async")
     fns = [functools.partial(make_env, env_id, obs, **env_kwargs) for _ in range(config.num_envs)]
-    cls = gym.vector.AsyncVectorEnv if resolve_vector_env(config, torch_threads) == "async" else gym.vector.SyncVectorEnv
+    asynchronous = resolve_vector_env(config, torch_threads) == "async"
+    cls = gym.vector.AsyncVectorEnv if asynchronous else gym.vector.SyncVectorEnv
     return cls(fns, autoreset_mode=AutoresetMode.SAME_STEP)
 
 
