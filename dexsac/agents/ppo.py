@@ -215,7 +215,7 @@ def value_loss(
 
 
 def explained_variance(predicted: torch.Tensor, target: torch.Tensor) -> float:
-    """1 - Var[target - predicted] / Var[target]: 1 is perfect, 0 no better than a constant; nan for a constant target."""
+    """1 - Var[target - predicted] / Var[target]: 1 is perfect, 0 is a constant's score; nan for constant targets."""
     var_target = target.var(unbiased=False)
     if var_target == 0:
         return float("nan")
