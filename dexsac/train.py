@@ -42,7 +42,6 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-import torch._dynamo  # noqa: F401 - see below
 from tqdm import tqdm
 
 from dexsac.agents.sac import SAC, SACConfig
@@ -51,10 +50,6 @@ from dexsac.errors import DexsacError
 from dexsac.evaluate import evaluate
 from dexsac.replay import ReplayBuffer
 from dexsac.video import VideoWriter, video_fps
-
-# torch imports torch._dynamo (and with it triton) lazily, when the first optimiser is built.
-# Importing triton after Mesa's EGL has been loaded for rendering segfaults (conflicting
-# LLVM / libstdc++; FACTS: import order matters), so it is imported here, before any env renders.
 
 # Independent random streams derived from the one run seed (SeedSequence keeps them uncorrelated,
 # so run seed 1 never replays run seed 0's episodes shifted by one).

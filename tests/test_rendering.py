@@ -71,3 +71,18 @@ def test_pixel_wrapper_refuses_envs_not_rendering_rgb_arrays():
 def test_actions_are_rescaled_to_unit_box():
     env = make_env("Pendulum-v1")
     assert np.all(env.action_space.low == -1) and np.all(env.action_space.high == 1)
+
+
+@pytest.mark.parametrize("env_id", ["dexsac/ValveTurnFixed-v0", "InvertedPendulum-v5"])
+def test_an_optimiser_can_be_built_after_rendering(env_id):
+    """torch's first Adam loads triton; after Mesa's LLVM it used to segfault (import order)."""
+    code = (
+        "import dexsac, torch\n"
+        "from dexsac.envs import make_env\n"
+        f"env = make_env({env_id!r}, 'pixels'); env.reset(seed=0); env.step(env.action_space.sample())\n"
+        "torch.optim.Adam(torch.nn.Linear(2, 2).parameters())\n"
+        "print('ok')"
+    )
+    result = _python(code)
+    assert result.returncode == 0, result.stderr[-500:]
+    assert result.stdout.strip() == "ok"

@@ -14,6 +14,7 @@ import numpy as np
 from gymnasium import spaces
 
 from dexsac.envs.pixels import PixelObservation
+from dexsac.envs.rendering import load_torch_compiler_first
 
 VALVE_IDS = ("dexsac/ValveTurnFixed-v0", "dexsac/ValveTurnRandom-v0")
 OBS_MODES = ("state", "pixels")
@@ -91,6 +92,7 @@ def _make_pixel_env(env_id: str, image_size: int, frame_stack: int, **kwargs) ->
         env.close()
         raise ValueError(f"{env_id} cannot serve pixels: its render modes are {modes}")
     _fast_software_rendering(env)
+    load_torch_compiler_first()  # before Gymnasium's renderer opens its GL context
     try:  # a first frame now, so a missing renderer dependency fails here, clearly
         env.reset()
         env.render()

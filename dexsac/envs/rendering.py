@@ -59,8 +59,23 @@ def import_mujoco():
     return mujoco
 
 
+def load_torch_compiler_first() -> None:
+    """Import torch's compiler stack before the first OpenGL context exists.
+
+    torch builds its first optimiser by importing torch._dynamo, which loads triton and
+    its LLVM. Loaded after Mesa's libLLVM (EGL/llvmpipe), it segfaults the process;
+    loaded before, both work (FACTS.md: import order matters). Every renderer comes
+    through here, so this is the one place that must get the order right.
+    """
+    try:
+        import torch._dynamo  # noqa: F401
+    except ImportError:  # no torch, or a build without the compiler: nothing to clash with
+        pass
+
+
 def make_renderer(model, height: int, width: int):
     """A mujoco.Renderer, or RenderingUnavailableError naming what to install."""
+    load_torch_compiler_first()
     mujoco = import_mujoco()
     backend = os.environ.get("MUJOCO_GL", "")
     if backend.lower() in ("disable", "disabled", "off", "false", "0"):
