@@ -198,8 +198,8 @@ def main(argv: list[str] | None = None) -> int:
     from dexsac.errors import DexsacError
     from dexsac.replay import BufferTooLargeError
 
-    # Gymnasium notes on every Pendulum run and on make_env's render probe, in yellow: noise here.
-    warnings.filterwarnings("ignore", message=r".*precision lowered by casting to float32")
+    # make_env's render probe of an env that cannot render makes Gymnasium warn, in yellow, before
+    # our one-line error says the same.
     warnings.filterwarnings("ignore", message=r".*initialised with render_mode=.* not in the possible render_modes")
     try:
         args = build_parser().parse_args(argv)

@@ -44,6 +44,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from dexsac.agents.ppo import PPO, PPOConfig, make_vector_env
 from dexsac.agents.sac import SAC, SACConfig
 from dexsac.envs import DEFAULT_FRAME_STACK, DEFAULT_IMAGE_SIZE, make_env
 from dexsac.errors import DexsacError
@@ -491,25 +492,33 @@ class Run:
             total[1] += 1
 
     def end_step(self, step: int) -> None:
-        """Called by the loop after env step number `step` (1-based): progress, evaluation, checkpoints."""
-        self.step = step
-        self.pbar.update(1)
+        """Called by the loop when the env has taken `step` steps in all (1-based).
+
+        Steps may jump (PPO reports whole rollouts): evaluation, videos and checkpoints
+        happen at the first call at or past each multiple of their period.
+        """
+        previous, self.step = self.step, step
+        self.pbar.update(step - previous)
         cfg = self.cfg
-        final = step == cfg.steps
-        if step % cfg.eval_every == 0 or final:
-            self._evaluate(video=cfg.video_every > 0 and step % cfg.video_every == 0)
-        elif cfg.video_every and step % cfg.video_every == 0:
+
+        def due(every: int) -> bool:
+            return every > 0 and step // every > previous // every
+
+        final = step >= cfg.steps
+        if due(cfg.eval_every) or final:
+            self._evaluate(video=due(cfg.video_every))
+        elif due(cfg.video_every):
             t = time.perf_counter()
             self._video_episode()
             self._pause_from(t)
-        if step % cfg.checkpoint_every == 0 or final:
+        if due(cfg.checkpoint_every) or final:
             t = time.perf_counter()
             self.save()
             self._pause_from(t)
-        if step % 100 == 0 or final:
-            # Rate over the last 100 steps of training time (evaluation excluded).
+        if due(100) or final:
+            # Rate since the last progress update, in training time (evaluation excluded).
             now = self.train_time()
-            mark_step, mark_time = self._pbar_mark or (step - 100, now)
+            mark_step, mark_time = self._pbar_mark or (previous, now)
             self._pbar_mark = (step, now)
             postfix = {"sps": f"{(step - mark_step) / max(now - mark_time, 1e-9):.0f}"} if now > mark_time else {}
             if self.recent_returns:
@@ -741,3 +750,35 @@ def _make_sac(observation_space, action_space, config: SACConfig, device: str) -
 
 
 register_algorithm("sac", Algorithm(config_cls=SACConfig, make_agent=_make_sac, loop=_sac_loop))
+
+
+# ---------------------------------------------------------------------------- PPO
+
+
+def _ppo_loop(run: Run, agent: PPO, config: PPOConfig, start: dict | None) -> None:
+    """On-policy loop: collect a rollout from the vector env, update, report the steps taken.
+
+    Evaluations and checkpoints fall on the first rollout boundary at or past their period.
+    The last rollout is shortened so the run takes exactly --steps env steps. A resumed run
+    starts fresh episodes (the vector env is not checkpointed; agent and normalisers are).
+    """
+    cfg = run.cfg
+    envs = make_vector_env(
+        cfg.env, cfg.obs, config, torch_threads=cfg.torch_threads, image_size=cfg.image_size, frame_stack=cfg.frame_stack
+    )
+    try:
+        obs, _ = envs.reset(seed=derived_seed(cfg.seed, TRAIN_EPISODE_STREAM, run.train_episodes))
+        step = run.step
+        while step < cfg.steps:
+            num_steps = min(config.num_steps, -(-(cfg.steps - step) // config.num_envs))
+            rollout, obs, episodes = agent.collect(envs, obs, num_steps)
+            run.record_losses(agent.update(rollout, progress=step / cfg.steps))
+            for episode in episodes:
+                run.episode_end(episode["return"])
+            step = min(step + num_steps * config.num_envs, cfg.steps)
+            run.end_step(step)
+    finally:
+        envs.close()
+
+
+register_algorithm("ppo", Algorithm(config_cls=PPOConfig, make_agent=PPO, loop=_ppo_loop))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import shutil
 
@@ -145,3 +146,23 @@ def test_bad_settings_are_value_errors(tmp_path):
         with pytest.raises(ValueError):
             tiny(tmp_path / "x", **bad)[0].validate()
     assert not list(tmp_path.iterdir())  # validation comes before anything is written
+
+
+def test_ppo_runs_through_the_same_trainer_and_evaluates_at_rollout_boundaries(tmp_path):
+    from dexsac.agents.ppo import PPOConfig
+
+    out = tmp_path / "ppo"
+    cfg = TrainConfig(
+        algo="ppo", env="InvertedPendulum-v5", steps=700, eval_every=250, eval_episodes=1, out=str(out), progress=False
+    )
+    ppo = PPOConfig(num_steps=128, num_minibatches=4, update_epochs=2)
+    train(cfg, ppo)
+    # Rollouts of 128 steps: the first boundary past 250 is 256, past 500 is 512; the last
+    # rollout is cut to 60 steps so the run takes exactly 700.
+    rows = read_metrics(out)
+    assert [int(r["step"]) for r in rows] == [256, 512, 700]
+    assert all(float(r["policy_loss"]) == float(r["policy_loss"]) for r in rows)  # finite, present
+    assert latest_checkpoint(out).name == "step_000000700"
+
+    train(dataclasses.replace(cfg, steps=1000, resume=True), ppo)
+    assert [int(r["step"]) for r in read_metrics(out)] == [256, 512, 700, 828, 1000]

@@ -76,7 +76,8 @@ def make_env(
         env.close()
         raise ValueError(f"{env_id} has {name} actions; dexsac agents need continuous (Box) actions")
     if normalize_actions and not (np.all(env.action_space.low == -1) and np.all(env.action_space.high == 1)):
-        env = gym.wrappers.RescaleAction(env, -1.0, 1.0)
+        unit = np.ones(env.action_space.shape, np.float32)  # float32 bounds: no precision warning
+        env = gym.wrappers.RescaleAction(env, -unit, unit)
     return env
 
 
