@@ -1,9 +1,13 @@
-"""`dexsac train | eval`: flags generated from the settings dataclasses, one-line errors.
+"""`dexsac train | eval | compare`: flags generated from the settings dataclasses, one-line errors.
 
 `dexsac train` has one flag per field of `TrainConfig` and of each registered
 algorithm's config (SACConfig, ...): flag name = field name with dashes, help =
 the field's docstring, so a setting is written down once. Mistakes the user can
 fix print a single `dexsac: error: ...` line and exit with status 2.
+
+`dexsac compare` has one flag per field of `CompareConfig`, and each
+algorithm's settings under the algorithm's name: `--sac-learning-starts`,
+`--ppo-num-steps` (the same field docstrings as help).
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import warnings
 from pathlib import Path
 
 ALGO_PREFIX = "algo:"  # argparse dest of algorithm settings, kept apart from TrainConfig's
+COMPARE_ALGO_SEP = ":"  # `dexsac compare` dest of an algorithm setting: "<algo>:<field>"
 
 
 class _Parser(argparse.ArgumentParser):
@@ -85,7 +90,9 @@ def _flag_kwargs(hint) -> dict:
     return {"type": _int if hint is int else hint}
 
 
-def _add_fields(parser: argparse._ArgumentGroup, cls, dest_prefix: str = "", skip=()) -> list[str]:
+def _add_fields(
+    parser: argparse._ArgumentGroup, cls, dest_prefix: str = "", skip=(), flag_prefix: str = ""
+) -> list[str]:
     hints = typing.get_type_hints(cls)
     docs = field_docs(cls)
     added = []
@@ -104,7 +111,7 @@ def _add_fields(parser: argparse._ArgumentGroup, cls, dest_prefix: str = "", ski
         if kwargs.get("action") is not argparse.BooleanOptionalAction and "choices" not in kwargs:
             kwargs["metavar"] = f.name.upper()
         parser.add_argument(
-            "--" + f.name.replace("_", "-"),
+            "--" + flag_prefix + f.name.replace("_", "-"),
             dest=dest_prefix + f.name,
             default=argparse.SUPPRESS,  # absent flags stay absent: --resume keeps the saved value
             help=help_text,
@@ -145,6 +152,20 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--seed", type=_int, default=None, help="evaluation seed (default: the run's seed)")
     evaluate.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto", help="torch device")
     evaluate.add_argument("--torch-threads", type=_int, default=1, help="torch CPU threads")
+
+    from dexsac.compare import CompareConfig
+
+    compare = commands.add_parser(
+        "compare",
+        help="time to solve: train every algo x seed, compare steps, robot hours and wall-clock",
+        description="Train each --algos x --seeds run into DIR/runs/<algo>-seed<k>/ (resuming unfinished ones), "
+        "then write DIR/results.json, DIR/summary.md and DIR/curves.png. Algorithm settings take the "
+        "algorithm's name as a prefix: --sac-learning-starts 1000, --ppo-num-steps 512.",
+    )
+    _add_fields(compare.add_argument_group("experiment"), CompareConfig)
+    for name, algorithm in ALGORITHMS.items():
+        group = compare.add_argument_group(f"{name} hyperparameters (--{name}-<setting>)")
+        _add_fields(group, algorithm.config_cls, f"{name}{COMPARE_ALGO_SEP}", flag_prefix=f"{name}-")
     return parser
 
 
@@ -188,7 +209,28 @@ def _eval(args: argparse.Namespace) -> None:
     print(text)
 
 
-COMMANDS = {"train": _train, "eval": _eval}
+def _compare(args: argparse.Namespace) -> None:
+    from dexsac.compare import CompareConfig, run_compare
+    from dexsac.train import ALGORITHMS
+
+    given = {key: value for key, value in vars(args).items() if key != "command"}
+    algo_given: dict[str, dict] = {}
+    for key in [key for key in given if COMPARE_ALGO_SEP in key]:
+        algo, name = key.split(COMPARE_ALGO_SEP, 1)
+        algo_given.setdefault(algo, {})[name] = given.pop(key)
+    cfg = CompareConfig(**given)
+    cfg.validate()
+    for algo, settings in algo_given.items():
+        if algo not in cfg.algos:
+            flags = ", ".join(f"--{algo}-" + name.replace("_", "-") for name in settings)
+            raise ValueError(f"{flags} given, but {algo} is not in --algos {' '.join(cfg.algos)}")
+    algo_configs = {algo: ALGORITHMS[algo].config_cls(**algo_given.get(algo, {})) for algo in cfg.algos}
+    out = run_compare(cfg, algo_configs)
+    print((out / "summary.md").read_text())
+    print(f"results written to {out}/results.json, summary.md and curves.png")
+
+
+COMMANDS = {"train": _train, "eval": _eval, "compare": _compare}
 
 
 def main(argv: list[str] | None = None) -> int:
