@@ -1,0 +1,310 @@
+"""`dexsac compare`: time to solve, the summary and its ratio, parallel runs (local and Ray), resume, the notebook."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from dexsac import compare
+from dexsac.agents.ppo import PPOConfig
+from dexsac.agents.sac import SACConfig
+from dexsac.cli import main
+from dexsac.compare import (
+    CompareConfig,
+    build_results,
+    check_compare_dir,
+    criterion,
+    experiment_settings,
+    rescore,
+    run_compare,
+    run_result,
+    run_specs,
+    summarize,
+    summary_markdown,
+    time_to_solve,
+)
+from dexsac.errors import DexsacError
+from dexsac.evaluate import evaluate_run
+from dexsac.train import train
+
+NOTEBOOK = Path(__file__).resolve().parents[1] / "notebooks" / "time_to_solve.ipynb"
+DT = 0.05  # Pendulum-v1
+TINY_SAC = dict(learning_starts=300, batch_size=32, hidden_sizes=(32, 32))
+TINY_PPO = dict(num_steps=128, update_epochs=2, num_minibatches=2, hidden_sizes=(16, 16))
+# Every run "solves" at its first evaluation: deterministic steps to solve, whatever the policies learn.
+BASE_FLAGS = [
+    "--env", "Pendulum-v1", "--steps", "400", "--eval-every", "200", "--eval-episodes", "1", "--return-threshold=-1e9",
+]  # fmt: skip
+SAC_FLAGS = ["--sac-learning-starts", "300", "--sac-batch-size", "32", "--sac-hidden-sizes", "32", "32"]
+PPO_FLAGS = ["--ppo-num-steps", "128", "--ppo-update-epochs", "2", "--ppo-num-minibatches", "2"]
+PPO_FLAGS += ["--ppo-hidden-sizes", "16", "16"]
+
+
+def tiny_config(out, **overrides) -> CompareConfig:
+    settings = dict(env="Pendulum-v1", seeds=1, steps=400, eval_every=200, eval_episodes=1, return_threshold=-1e9)
+    return CompareConfig(out=str(out), **{**settings, **overrides})
+
+
+TINY_ALGOS = {"sac": SACConfig(**TINY_SAC), "ppo": PPOConfig(**TINY_PPO)}
+
+
+def row(step, success=None, ret=None, dt=0.1, seconds_per_step=0.01) -> dict:
+    return {
+        "step": step,
+        "wall_time_s": step * seconds_per_step,
+        "wall_time_total_s": step * seconds_per_step + 100.0,  # evaluation time: never counted
+        "robot_time_s": step * dt,
+        "eval_return": ret,
+        "eval_success_rate": success,
+    }
+
+
+def solved_after(step: int | None, last=4000) -> list[dict]:
+    """A curve evaluated every 1000 steps that first reaches success 1.0 at `step` (None: never)."""
+    return [row(s, 1.0 if step is not None and s >= step else 0.2) for s in range(1000, last + 1, 1000)]
+
+
+def read_steps(run_dir: Path) -> list[int]:
+    with open(run_dir / "metrics.csv", newline="") as f:
+        return [int(r["step"]) for r in csv.DictReader(f)]
+
+
+# ---------------------------------------------------------------------------- time to solve
+
+
+def test_time_to_solve_is_the_first_evaluation_at_the_threshold():
+    curve = [row(1000, 0.2), row(2000, 0.8), row(3000, 0.5), row(4000, 1.0)]
+    solved = time_to_solve(curve, "eval_success_rate", 0.8)
+    assert solved["step"] == 2000  # not the later, higher one; a dip afterwards does not undo it
+    assert solved["robot_hours"] == pytest.approx(2000 * 0.1 / 3600)
+    assert solved["wall_minutes"] == pytest.approx(2000 * 0.01 / 60)  # training time, not wall_time_total_s
+
+
+def test_never_solved_is_none_and_the_run_is_kept_as_not_solved():
+    curve = [row(1000, 0.2), row(2000, 0.79)]
+    assert time_to_solve(curve, "eval_success_rate", 0.8) is None
+    result = run_result("ppo", 3, curve, "eval_success_rate", 0.8)
+    assert result["solved"] is False and result["steps_to_solve"] is None and result["robot_hours_to_solve"] is None
+    assert result["final_step"] == 2000 and result["final_success_rate"] == 0.79 and len(result["curve"]) == 2
+    (entry,) = summarize([result], ["ppo"], "state")
+    assert entry["seeds"] == 1 and entry["solved"] == 0 and entry["steps"]["median"] is None
+
+
+def test_return_threshold_judges_the_return_where_the_env_has_no_success():
+    curve = [row(200, ret=-1300.0), row(400, ret=-900.0), row(600, ret=-150.0)]
+    assert criterion(0.8, -200.0) == ("eval_return", -200.0)
+    assert criterion(0.8) == ("eval_success_rate", 0.8)
+    assert time_to_solve(curve, "eval_success_rate", 0.8) is None  # Pendulum: success rate is None
+    assert time_to_solve(curve, *criterion(0.8, -1000.0))["step"] == 400
+    assert time_to_solve(curve, *criterion(0.8, -200.0))["step"] == 600
+
+
+# ---------------------------------------------------------------------------- summary and ratio
+
+
+def results_for(curves: dict) -> dict:
+    settings = dict(
+        env="dexsac/ValveTurnFixed-v0", obs="state", algos=["sac", "ppo"], seeds=3, steps=4000,
+        eval_every=1000, eval_episodes=10, threshold=0.8, return_threshold=None, torch_threads=1,
+    )  # fmt: skip
+    return build_results(settings, {}, {"dt": 0.1}, curves)
+
+
+def test_summary_medians_spread_and_ratio_of_median_robot_hours_and_wall_clock():
+    curves = {("sac", 0): solved_after(1000), ("sac", 1): solved_after(2000), ("sac", 2): solved_after(3000)}
+    # PPO: one seed never solves; it counts as the slowest, so the median is the middle solved seed.
+    curves.update({("ppo", 0): solved_after(4000), ("ppo", 1): solved_after(None), ("ppo", 2): solved_after(3000)})
+    results = results_for(curves)
+    sac, ppo = results["summary"]
+    assert sac["solved"] == 3 and sac["steps"] == {"median": 2000, "min": 1000, "max": 3000}
+    assert ppo["solved"] == 2 and ppo["steps"] == {"median": 4000, "min": 3000, "max": None}
+    assert ppo["robot_hours"]["median"] == pytest.approx(4000 * 0.1 / 3600)
+    ratio = results["ratio"]
+    assert ratio["numerator"] == "sac" and ratio["denominator"] == "ppo" and ratio["unsolved"] == []
+    assert ratio["robot_hours"] == pytest.approx(0.5) and ratio["wall_minutes"] == pytest.approx(0.5)
+
+    text = summary_markdown(results)
+    assert "| sac | state | 3 | 3/3 | 2000 (1000 - 3000) |" in text
+    assert "| ppo | state | 3 | 2/3 | 4000 (3000 - not solved) |" in text
+    assert "ppo: 1 of 3 seeds not solved within 4000 steps" in text
+    assert "SAC/PPO ratio of median robot hours: 0.5; of median wall-clock minutes: 0.5" in text
+
+
+def test_ratio_is_not_defined_when_the_median_seed_did_not_solve():
+    curves = {("sac", k): solved_after(1000) for k in range(3)}
+    curves.update({("ppo", 0): solved_after(2000), ("ppo", 1): solved_after(None), ("ppo", 2): solved_after(None)})
+    results = results_for(curves)
+    assert results["ratio"]["robot_hours"] is None and results["ratio"]["unsolved"] == ["ppo"]
+    text = summary_markdown(results)
+    assert "ppo: 2 of 3 seeds not solved within 4000 steps" in text
+    assert "SAC/PPO ratio: not defined: the median seed of PPO did not solve within 4000 steps" in text
+
+
+def test_rescore_judges_the_same_curves_by_another_threshold():
+    results = results_for({("sac", 0): [row(1000, 0.5), row(2000, 0.9)], ("ppo", 0): [row(1000, 0.3)]})
+    assert results["runs"][0]["steps_to_solve"] == 2000 and not results["runs"][1]["solved"]
+    looser = rescore(results, threshold=0.3)
+    assert [r["steps_to_solve"] for r in looser["runs"]] == [1000, 1000]
+    assert looser["criterion"] == {"metric": "eval_success_rate", "threshold": 0.3}
+
+
+# ---------------------------------------------------------------------------- end to end
+
+
+@pytest.fixture(scope="module")
+def compared(tmp_path_factory):
+    """A tiny SAC-vs-PPO compare on Pendulum through the CLI, 2 seeds each, on 2 spawned local workers."""
+    out = tmp_path_factory.mktemp("compare") / "pendulum"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(compare, "available_cpus", lambda: 2)  # the spawn path even on a 1-core machine
+        args = ["compare", *BASE_FLAGS, *SAC_FLAGS, *PPO_FLAGS, "--algos", "sac", "ppo", "--seeds", "2"]
+        assert main([*args, "--out", str(out)]) == 0
+    return out
+
+
+def test_compare_writes_results_summary_and_curves(compared):
+    results = json.loads((compared / "results.json").read_text())
+    assert results["settings"]["env"] == "Pendulum-v1" and results["settings"]["seeds"] == 2
+    assert results["algo_configs"]["sac"]["learning_starts"] == 300
+    assert results["algo_configs"]["ppo"]["num_steps"] == 128
+    assert results["criterion"] == {"metric": "eval_return", "threshold": -1e9}
+    assert results["env"]["dt"] == pytest.approx(DT)
+    names = ["sac-seed0", "sac-seed1", "ppo-seed0", "ppo-seed1"]
+    assert results["execution"]["runs"] == dict.fromkeys(names, "trained")
+    assert [(r["algo"], r["seed"]) for r in results["runs"]] == [("sac", 0), ("sac", 1), ("ppo", 0), ("ppo", 1)]
+    for run in results["runs"]:
+        first = run["curve"][0]
+        # SAC evaluates at 200; PPO at its first rollout boundary past 200 (2 x 128).
+        assert run["solved"] and run["steps_to_solve"] == {"sac": 200, "ppo": 256}[run["algo"]] == first["step"]
+        assert run["robot_hours_to_solve"] == pytest.approx(first["step"] * DT / 3600)
+        assert run["wall_minutes_to_solve"] == pytest.approx(first["wall_time_s"] / 60)
+        assert run["curve"][-1]["step"] == run["final_step"] == 400
+        assert run["final_return"] == run["curve"][-1]["eval_return"] and run["final_success_rate"] is None
+    assert results["ratio"]["robot_hours"] == pytest.approx(200 / 256)
+
+    summary = (compared / "summary.md").read_text()
+    assert "| algo | obs | seeds | solved | env steps | robot hours | wall-clock minutes | final return |" in summary
+    assert "| sac | state | 2 | 2/2 | 200 (200 - 200) |" in summary
+    assert "| ppo | state | 2 | 2/2 | 256 (256 - 256) |" in summary
+    assert "SAC/PPO ratio of median robot hours: 0.781" in summary
+    assert (compared / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_each_run_is_an_ordinary_run_directory(compared):
+    for algo, seed in [("sac", 0), ("ppo", 1)]:
+        run_dir = compared / "runs" / f"{algo}-seed{seed}"
+        config = json.loads((run_dir / "config.json").read_text())
+        assert config["algo"] == algo and config["train"]["seed"] == seed
+        assert {k: config["train"][k] for k in ("env", "obs", "steps", "eval_every", "eval_episodes")} == {
+            "env": "Pendulum-v1", "obs": "state", "steps": 400, "eval_every": 200, "eval_episodes": 1,
+        }  # fmt: skip
+        assert config["algo_config"]["hidden_sizes"] == list({"sac": TINY_SAC, "ppo": TINY_PPO}[algo]["hidden_sizes"])
+    assert evaluate_run(compared / "runs" / "sac-seed0", episodes=1)["episodes"] == 1  # what `dexsac eval DIR` does
+
+
+def test_an_interrupted_compare_resumes_unfinished_runs_and_reuses_finished_ones(tmp_path, capsys):
+    cfg = tiny_config(tmp_path / "cmp", workers=1)
+    specs = run_specs(cfg, TINY_ALGOS)
+    check_compare_dir(Path(cfg.out), experiment_settings(cfg, TINY_ALGOS))  # as the interrupted compare did
+    sac_cfg, sac_algo = specs["sac", 0]
+    train(dataclasses.replace(sac_cfg, steps=200), sac_algo)  # stopped halfway, with a checkpoint at 200
+    ppo_dir = Path(specs["ppo", 0][0].out)  # killed before its first checkpoint: nothing to resume
+    ppo_dir.mkdir(parents=True)
+    (ppo_dir / "metrics.csv").write_text("step,wall_time_s\n")
+
+    run_compare(cfg, TINY_ALGOS)
+    results = json.loads((tmp_path / "cmp" / "results.json").read_text())
+    assert results["execution"]["runs"] == {"sac-seed0": "resumed", "ppo-seed0": "trained"}
+    sac_dir = Path(sac_cfg.out)
+    assert len(json.loads((sac_dir / "config.json").read_text())["resumed"]) == 1
+    assert read_steps(sac_dir) == [200, 400] and read_steps(ppo_dir) == [256, 400]
+    assert "[resumed]" in capsys.readouterr().err
+
+    metrics_before = (sac_dir / "metrics.csv").read_bytes()
+    run_compare(cfg, TINY_ALGOS)  # everything finished: reused, nothing retrained
+    results = json.loads((tmp_path / "cmp" / "results.json").read_text())
+    assert set(results["execution"]["runs"].values()) == {"reused"}
+    assert (sac_dir / "metrics.csv").read_bytes() == metrics_before
+
+
+def test_other_settings_in_the_same_directory_are_refused_in_one_line(tmp_path, capsys):
+    out = tmp_path / "cmp"
+    cfg = tiny_config(out, algos=("sac",))
+    check_compare_dir(out, experiment_settings(cfg, {"sac": SACConfig(**TINY_SAC)}))
+    args = ["compare", *BASE_FLAGS, *SAC_FLAGS, "--algos", "sac", "--seeds", "1", "--steps", "600", "--out", str(out)]
+    code = main(args)
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and err.startswith("dexsac: error: ")
+    assert "other settings" in err and "steps 400 -> 600" in err
+    assert not (out / "runs").exists()  # refused before any run started
+    with pytest.raises(DexsacError, match=r"sac\.learning_starts 300 -> 10\)"):
+        check_compare_dir(out, experiment_settings(cfg, {"sac": SACConfig(**{**TINY_SAC, "learning_starts": 10})}))
+
+
+def test_env_without_success_needs_a_return_threshold(tmp_path, capsys):
+    code = main(["compare", "--env", "Pendulum-v1", "--algos", "sac", "--seeds", "1", "--steps", "10",
+                 "--out", str(tmp_path / "cmp")])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 2 and "--return-threshold" in err and err.count("\n") == 1
+
+
+def test_missing_ray_names_the_extra(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    with pytest.raises(DexsacError, match=r"pip install 'dexsac\[ray\]'"):
+        run_compare(tiny_config(tmp_path / "cmp", backend="ray", algos=("sac",)), {"sac": TINY_ALGOS["sac"]})
+
+
+def test_ray_backend_runs_the_same_run_function(tmp_path):
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        cfg = tiny_config(tmp_path / "cmp", algos=("sac",), steps=200, backend="ray")
+        run_compare(cfg, {"sac": SACConfig(**TINY_SAC)})
+    finally:
+        ray.shutdown()
+    results = json.loads((tmp_path / "cmp" / "results.json").read_text())
+    assert results["execution"]["backend"] == "ray" and results["execution"]["runs"] == {"sac-seed0": "trained"}
+    assert results["runs"][0]["steps_to_solve"] == 200
+    assert read_steps(tmp_path / "cmp" / "runs" / "sac-seed0") == [200]
+
+
+# ---------------------------------------------------------------------------- the notebook
+
+
+def test_notebook_is_stored_without_outputs():
+    nbformat = pytest.importorskip("nbformat")
+    notebook = nbformat.read(NOTEBOOK, as_version=4)
+    code = [cell for cell in notebook.cells if cell.cell_type == "code"]
+    assert code and all(not cell.outputs and cell.execution_count is None for cell in code)
+
+
+def test_notebook_shows_the_table_and_the_curves_of_a_compare(compared, tmp_path, monkeypatch):
+    import nbclient
+    import nbformat
+
+    # A kernel spec of this very interpreter, found first on JUPYTER_PATH: no install step, no other python.
+    spec_dir = tmp_path / "jupyter" / "kernels" / "dexsac-test"
+    spec_dir.mkdir(parents=True)
+    argv = [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"]
+    (spec_dir / "kernel.json").write_text(json.dumps({"argv": argv, "display_name": "dexsac", "language": "python"}))
+    monkeypatch.setenv("JUPYTER_PATH", str(tmp_path / "jupyter"))
+    monkeypatch.setenv("IPYTHONDIR", str(tmp_path / "ipython"))
+    monkeypatch.setenv("DEXSAC_COMPARE_DIR", str(compared))
+    monkeypatch.delenv("MPLBACKEND", raising=False)
+
+    notebook = nbformat.read(NOTEBOOK, as_version=4)
+    client = nbclient.NotebookClient(
+        notebook, kernel_name="dexsac-test", timeout=120, resources={"metadata": {"path": str(NOTEBOOK.parent)}}
+    )
+    client.execute()
+    outputs = [output for cell in notebook.cells if cell.cell_type == "code" for output in cell.outputs]
+    assert not [o for o in outputs if o.output_type == "error"]
+    markdown = [o["data"]["text/markdown"] for o in outputs if "text/markdown" in o.get("data", {})]
+    assert any("| sac | state | 2 | 2/2 |" in text for text in markdown)  # the summary table
+    assert any("| ppo | 1 | 256 |" in text for text in markdown)  # the per-run table
+    assert any("image/png" in o.get("data", {}) for o in outputs)  # the curves
