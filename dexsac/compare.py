@@ -8,6 +8,7 @@ directory, DIR/runs/<algo>-seed<k>/ (made by `dexsac.train.train`, so
     DIR/results.json   settings, one row per run (time to solve or null, final figures, the curve), summary
     DIR/summary.md     the table: median (min - max) over seeds of steps / robot hours / wall-clock to solve
     DIR/curves.png     success rate (or return) against robot hours and against wall-clock, a line per seed
+    DIR/.lock          held while a compare runs there: a second one in the same DIR is refused
 
 Solved means the first evaluation at which the deterministic policy's success
 rate reaches `threshold` (or, with `return_threshold`, its return reaches that).
@@ -34,6 +35,7 @@ import os
 import shutil
 import statistics
 import sys
+import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass
@@ -415,6 +417,30 @@ def run_one(train_cfg, algo_cfg) -> dict:
 def _init_worker(torch_threads: int) -> None:
     # Before torch is imported in the fresh (spawned) process, so OpenMP starts with this many threads.
     os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = str(torch_threads)
+    # A worker outliving a killed compare would keep writing its run while the rerun resumes it.
+    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True).start()
+
+
+def _exit_with_parent(parent: int) -> None:
+    while os.getppid() == parent:
+        time.sleep(1.0)
+    os._exit(1)
+
+
+@contextlib.contextmanager
+def _lock(out: Path):
+    """Hold DIR/.lock while running: a second compare in the same DIR would train the same runs twice."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: no lock
+        yield
+        return
+    with open(out / ".lock", "w") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise DexsacError(f"another dexsac compare is running in {out}; wait for it or stop it") from None
+        yield
 
 
 # ---------------------------------------------------------------------------- the experiment
@@ -642,10 +668,11 @@ def run_compare(cfg: CompareConfig, algo_configs: dict[str, Any] | None = None) 
         result = run_result(*key, outcome["curve"], metric, threshold) if "curve" in outcome else None
         print(_progress_line(done, len(specs), *key, outcome, result), file=sys.stderr, flush=True)
 
-    if cfg.backend == "ray":
-        outcomes = _execute_ray(cfg, specs, report)
-    else:
-        outcomes = _execute(cfg, specs, workers, report)
+    with _lock(out):
+        if cfg.backend == "ray":
+            outcomes = _execute_ray(cfg, specs, report)
+        else:
+            outcomes = _execute(cfg, specs, workers, report)
     failed = [f"{run_name(*key)}: {outcomes[key]['error']}" for key in specs if "error" in outcomes[key]]
     if failed:
         raise DexsacError(

@@ -246,6 +246,17 @@ def test_other_settings_in_the_same_directory_are_refused_in_one_line(tmp_path, 
         check_compare_dir(out, experiment_settings(cfg, {"sac": SACConfig(**{**TINY_SAC, "learning_starts": 10})}))
 
 
+def test_a_second_compare_in_the_same_directory_is_refused_while_one_runs(tmp_path):
+    fcntl = pytest.importorskip("fcntl")
+    cfg = tiny_config(tmp_path / "cmp", algos=("sac",))
+    (tmp_path / "cmp").mkdir()
+    with open(tmp_path / "cmp" / ".lock", "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as the running compare does
+        with pytest.raises(DexsacError, match="another dexsac compare is running"):
+            run_compare(cfg, {"sac": TINY_ALGOS["sac"]})
+    assert not (tmp_path / "cmp" / "runs").exists()
+
+
 def test_env_without_success_needs_a_return_threshold(tmp_path, capsys):
     code = main(["compare", "--env", "Pendulum-v1", "--algos", "sac", "--seeds", "1", "--steps", "10",
                  "--out", str(tmp_path / "cmp")])  # fmt: skip
