@@ -69,6 +69,8 @@ class CompareConfig:
     """solved at the first evaluation whose success rate is at least this"""
     return_threshold: float | None = None
     """solved at the first evaluation whose mean return is at least this, instead (envs without success)"""
+    stop_when_solved: bool = False
+    """end each run at its first evaluation at the threshold (its time to solve is known; saves compute)"""
     workers: int | None = None
     """runs at once (default local: cores // torch_threads; ray: as many as the cluster schedules)"""
     backend: Literal["local", "ray"] = "local"
@@ -109,6 +111,8 @@ class CompareConfig:
             raise ValueError(f"--threshold is a success rate in (0, 1], got {self.threshold}")
         if self.ray_address and self.backend != "ray":
             raise ValueError("--ray-address needs --backend ray")
+        if self.stop_when_solved and self.return_threshold is not None:
+            raise ValueError("--stop-when-solved stops on the success rate; it cannot be used with --return-threshold")
 
 
 # How runs are executed, not what they compute: these may change when an interrupted compare is rerun.
@@ -292,6 +296,7 @@ def summary_markdown(results: dict) -> str:
         f"Solved: the first evaluation ({s['eval_episodes']} deterministic episodes every {s['eval_every']} env steps)"
         f" with {what}. Budget: {s['steps']} env steps = {budget_hours:.3g} robot hours (dt {env['dt']:g} s).",
         "Cells: median over seeds (min - max). A seed that did not solve counts as slower than every seed that did.",
+        *(["Each run stopped at its first solving evaluation (--stop-when-solved)."] if s.get("stop_when_solved") else []),
         "",
         f"| algo | obs | seeds | solved | env steps | robot hours | wall-clock minutes | {final_name} |",
         "|---|---|---|---|---|---|---|---|",
@@ -395,11 +400,18 @@ def run_one(train_cfg, algo_cfg) -> dict:
     """
     from dexsac.train import _check_resume_matches, train
 
+    from dexsac.train import latest_checkpoint, load_checkpoint
+
     run_dir = Path(train_cfg.out)
     step = _latest_step(run_dir)
     if step is not None and step > train_cfg.steps:
         raise DexsacError(f"{run_dir} holds {step} steps, more than --steps {train_cfg.steps}")
-    if step == train_cfg.steps:
+    stopped = (
+        step is not None
+        and train_cfg.stop_at_success is not None
+        and load_checkpoint(latest_checkpoint(run_dir), with_replay=False)["trainer"].get("stopped", False)
+    )
+    if step == train_cfg.steps or stopped:
         _check_resume_matches(run_dir, train_cfg, algo_cfg)
         status = "reused"
     else:
@@ -488,6 +500,7 @@ def run_specs(cfg: CompareConfig, algo_configs: dict[str, Any]) -> dict[tuple[st
                 frame_stack=cfg.frame_stack,
                 torch_threads=cfg.torch_threads,
                 progress=False,
+                stop_at_success=cfg.threshold if cfg.stop_when_solved else None,
             )
             train_cfg.validate()
             specs[algo, seed] = (train_cfg, algo_configs[algo])

@@ -91,6 +91,8 @@ class TrainConfig:
     """write a checkpoint every this many steps (default: eval_every; always at the end)"""
     torch_threads: int = 1
     """torch CPU threads; keep threads + env workers <= cores (oversubscription is ruinous)"""
+    stop_at_success: float | None = None
+    """stop at the first evaluation whose success rate reaches this (time-to-solve runs); None: run all steps"""
     progress: bool = True
     """show a progress bar on stderr"""
     tensorboard: bool = True
@@ -118,12 +120,14 @@ class TrainConfig:
                 raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
         if self.video_every < 0:
             raise ValueError(f"--video-every must be >= 0 (0: no videos), got {self.video_every}")
+        if self.stop_at_success is not None and not 0 < self.stop_at_success <= 1:
+            raise ValueError(f"--stop-at-success is a success rate in (0, 1], got {self.stop_at_success}")
         if self.device == "cuda" and not torch.cuda.is_available():
             raise ValueError("--device cuda: torch sees no CUDA device here; use --device cpu or auto")
 
 
 # Settings that may change when a run is resumed; anything else must match config.json.
-RESUMABLE_CHANGES = ("steps", "resume", "device", "torch_threads", "progress", "tensorboard")
+RESUMABLE_CHANGES = ("steps", "resume", "device", "torch_threads", "progress", "tensorboard", "stop_at_success")
 
 
 # ---------------------------------------------------------------------------- algorithms
@@ -445,6 +449,7 @@ class Run:
         self.losses.update({k: list(v) for k, v in start.get("losses", {}).items()})
         self.last_eval = start.get("last_eval")  # (step, train time) of the previous metrics row
         self.last_success = start.get("last_success")
+        self.stopped = False  # set by an evaluation reaching cfg.stop_at_success: the loop ends there
         self._time_offset = start.get("wall_time_total_s", 0.0)
         self._paused = start.get("paused_s", 0.0)  # evaluation, videos, checkpoints
         self._t0 = time.perf_counter()
@@ -507,6 +512,7 @@ class Run:
         final = step >= cfg.steps
         if due(cfg.eval_every) or final:
             self._evaluate(video=due(cfg.video_every))
+            final = final or self.stopped
         elif due(cfg.video_every):
             t = time.perf_counter()
             self._video_episode()
@@ -551,6 +557,8 @@ class Run:
             if writer:
                 writer.close()
         self.last_success = result["success_rate"]
+        target = self.cfg.stop_at_success
+        self.stopped = target is not None and result["success_rate"] is not None and result["success_rate"] >= target
         row = {
             "step": self.step,
             "wall_time_s": train_time,
@@ -587,6 +595,7 @@ class Run:
             "losses": dict(self.losses),
             "last_eval": self.last_eval,
             "last_success": self.last_success,
+            "stopped": self.stopped,
             "wall_time_total_s": self.total_time(),
             "paused_s": self._paused,
             "rng": {
@@ -668,6 +677,9 @@ def train(cfg: TrainConfig, algo_cfg=None) -> Path:
     start = load_checkpoint(latest_checkpoint(run_dir), device) if cfg.resume else None
     if start and start["trainer"]["step"] > cfg.steps:
         raise DexsacError(f"--steps {cfg.steps} is below the checkpoint's step {start['trainer']['step']}")
+    last_success = start and start["trainer"].get("last_success")
+    if cfg.stop_at_success is not None and last_success is not None and last_success >= cfg.stop_at_success:
+        return run_dir  # it already reached its success target: nothing left to do
 
     torch.set_num_threads(cfg.torch_threads)
     random.seed(cfg.seed)
@@ -743,6 +755,8 @@ def _sac_loop(run: Run, agent: SAC, config: SACConfig, start: dict | None) -> No
                 run.record_losses(agent.update(buffer.sample(config.batch_size, sampling_rng)))
                 update_debt -= 1
         run.end_step(step)
+        if run.stopped:
+            break
 
 
 def _make_sac(observation_space, action_space, config: SACConfig, device: str) -> SAC:
@@ -769,7 +783,7 @@ def _ppo_loop(run: Run, agent: PPO, config: PPOConfig, start: dict | None) -> No
     try:
         obs, _ = envs.reset(seed=derived_seed(cfg.seed, TRAIN_EPISODE_STREAM, run.train_episodes))
         step = run.step
-        while step < cfg.steps:
+        while step < cfg.steps and not run.stopped:
             num_steps = min(config.num_steps, -(-(cfg.steps - step) // config.num_envs))
             rollout, obs, episodes = agent.collect(envs, obs, num_steps)
             run.record_losses(agent.update(rollout, progress=step / cfg.steps))

@@ -7,6 +7,8 @@ import dataclasses
 import json
 import shutil
 
+import gymnasium as gym
+import numpy as np
 import pytest
 
 from dexsac.agents.sac import SACConfig
@@ -166,3 +168,40 @@ def test_ppo_runs_through_the_same_trainer_and_evaluates_at_rollout_boundaries(t
 
     train(dataclasses.replace(cfg, steps=1000, resume=True), ppo)
     assert [int(r["step"]) for r in read_metrics(out)] == [256, 512, 700, 828, 1000]
+
+
+class _AlwaysSucceeds(gym.Env):
+    """A 10-step episode that reports success at every step: the stop rule's trigger."""
+
+    observation_space = gym.spaces.Box(-1, 1, (3,), np.float32)
+    action_space = gym.spaces.Box(-1, 1, (2,), np.float32)
+
+    def __init__(self, render_mode=None):
+        self.render_mode = render_mode
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros(3, np.float32), {"is_success": True}
+
+    def step(self, action):
+        self.t += 1
+        return np.zeros(3, np.float32), 0.0, False, self.t >= 10, {"is_success": True}
+
+
+def test_stop_at_success_ends_the_run_at_the_first_solving_evaluation(tmp_path):
+    if "dexsac-test/AlwaysSucceeds-v0" not in gym.registry:
+        gym.register("dexsac-test/AlwaysSucceeds-v0", entry_point=_AlwaysSucceeds)
+    out = tmp_path / "stop"
+    cfg, sac = tiny(out, steps=1000, env="dexsac-test/AlwaysSucceeds-v0", stop_at_success=0.8, learning_starts=50)
+    train(cfg, sac)
+    assert [int(r["step"]) for r in read_metrics(out)] == [100]
+    ckpt = load_checkpoint(latest_checkpoint(out), with_replay=False)
+    assert ckpt["trainer"]["step"] == 100 and ckpt["trainer"]["stopped"]
+
+    train(dataclasses.replace(cfg, resume=True), sac)  # already solved: nothing more to do
+    assert [int(r["step"]) for r in read_metrics(out)] == [100]
+
+    # Without the stop rule the same run continues to its budget.
+    train(dataclasses.replace(cfg, resume=True, stop_at_success=None, steps=300), sac)
+    assert [int(r["step"]) for r in read_metrics(out)] == [100, 200, 300]
