@@ -30,10 +30,14 @@ train: install
 test: install
 	$(PY) -m pytest -q
 
+# Throughput figures (minutes), the slow learning checks (Pendulum SAC, InvertedPendulum PPO),
+# then state SAC's time to solve the valve over 3 seeds (about an hour on 2 cores).
 bench: install
 	$(PIP) install -q -e '.[test,bench]'
 	$(PY) benchmarks/env_throughput.py
+	$(PY) benchmarks/sac_throughput.py
 	$(PY) -m pytest -q -m slow
+	$(PY) benchmarks/sac_learning.py --obs state --seeds 3
 
 clean:
 	rm -rf $(VENV) runs build *.egg-info

@@ -5,6 +5,10 @@ then times a fixed number of `SAC.update(buffer.sample(...))` calls: sampling is
 part of the figure because it is part of every training step.
 
     .venv/bin/python benchmarks/sac_throughput.py [--threads N] [--updates N] [--device cpu|cuda]
+
+Then the whole training loop (env step, replay, one update per step) of dexsac's SAC
+and of Stable-Baselines3's SAC (same 256x256 networks, batch 256) on the valve env,
+interleaved, with their ratio: SB3 is installed by `make bench` for this only.
 """
 
 from __future__ import annotations
@@ -67,33 +71,62 @@ def updates_per_second(
     return updates / (time.perf_counter() - start)
 
 
-def compare_with_sb3(updates: int, warmup: int) -> None:
-    """Stable-Baselines3's SAC on the same state shapes, for reference (only when SB3 is installed)."""
+def training_steps_per_second(env_id: str, learning_starts: int, steps: int) -> float:
+    """dexsac's whole training loop (env step + replay + one update per step), learning phase only."""
+    import csv
+    import tempfile
+
+    from dexsac.train import TrainConfig, train
+
+    with tempfile.TemporaryDirectory() as out:
+        cfg = TrainConfig(
+            env=env_id, steps=learning_starts + steps, eval_every=learning_starts, eval_episodes=1,
+            out=f"{out}/run", progress=False, tensorboard=False, torch_threads=torch.get_num_threads(),
+        )
+        train(cfg, SACConfig(learning_starts=learning_starts))
+        with open(f"{out}/run/metrics.csv") as f:
+            rows = list(csv.DictReader(f))
+    # Each row's steps_per_s covers the steps since the previous row; skip the random-action phase.
+    previous, seconds = learning_starts, 0.0
+    for row in rows:
+        if int(row["step"]) > learning_starts:
+            seconds += (int(row["step"]) - previous) / float(row["steps_per_s"])
+            previous = int(row["step"])
+    return (previous - learning_starts) / seconds
+
+
+def sb3_training_steps_per_second(env_id: str, learning_starts: int, steps: int) -> float | None:
+    """Stable-Baselines3's SAC on the same env, same sizes (256x256, batch 256, 1 update per step)."""
     try:
-        import gymnasium as gym
         from stable_baselines3 import SAC as SB3SAC
     except ImportError:
-        print("SB3 not installed")
-        return
+        return None
+    from dexsac.envs import make_env
 
-    class RandomStateEnv(gym.Env):
-        observation_space = spaces.Box(-np.inf, np.inf, (21,), np.float32)
-        action_space = ACTIONS
-
-        def reset(self, *, seed=None, options=None):
-            super().reset(seed=seed)
-            return self.observation_space.sample(), {}
-
-        def step(self, action):
-            return self.observation_space.sample(), 0.0, False, False, {}
-
-    # learning_starts = total steps: learn() only fills the buffer (and sets up SB3's logger).
-    model = SB3SAC("MlpPolicy", RandomStateEnv(), batch_size=256, learning_starts=2_000, device="cpu", verbose=0)
-    model.learn(total_timesteps=2_000)
-    model.train(gradient_steps=warmup, batch_size=256)
+    model = SB3SAC(
+        "MlpPolicy", make_env(env_id), batch_size=256, learning_starts=learning_starts, train_freq=1,
+        gradient_steps=1, policy_kwargs={"net_arch": [256, 256]}, device="cpu", verbose=0, seed=0,
+    )
+    model.learn(total_timesteps=learning_starts)  # the random-action phase, untimed
     start = time.perf_counter()
-    model.train(gradient_steps=updates, batch_size=256)
-    print(f"{'SB3 SAC state (obs 21, act 9)':40s} {updates / (time.perf_counter() - start):8.1f} updates/s")
+    model.learn(total_timesteps=steps, reset_num_timesteps=False)
+    return steps / (time.perf_counter() - start)
+
+
+def compare_with_sb3(env_id: str, learning_starts: int, steps: int, rounds: int) -> None:
+    """Training steps/s of ours and SB3's on `env_id`, interleaved rounds, medians and their ratio."""
+    ours, theirs = [], []
+    for _ in range(rounds):
+        ours.append(training_steps_per_second(env_id, learning_starts, steps))
+        sb3 = sb3_training_steps_per_second(env_id, learning_starts, steps)
+        if sb3 is None:
+            print("SB3 not installed (make bench installs it): no comparison")
+            break
+        theirs.append(sb3)
+    print(f"{'dexsac SAC training, ' + env_id:40s} {np.median(ours):8.1f} env steps/s (median of {len(ours)})")
+    if theirs:
+        print(f"{'SB3 SAC training, ' + env_id:40s} {np.median(theirs):8.1f} env steps/s (median of {len(theirs)})")
+        print(f"ratio dexsac / SB3: {np.median(ours) / np.median(theirs):.2f}")
 
 
 def main() -> None:
@@ -104,6 +137,9 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--cases", nargs="*", default=list(CASES), help="subset of case names")
+    parser.add_argument("--env", default="dexsac/ValveTurnFixed-v0", help="env of the training-loop comparison")
+    parser.add_argument("--train-steps", type=int, default=2000, help="timed learning steps per training run")
+    parser.add_argument("--rounds", type=int, default=2, help="interleaved rounds of ours vs SB3")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     print(
@@ -119,7 +155,7 @@ def main() -> None:
             args.batch_size,
         )
         print(f"{name:40s} {rate:8.1f} updates/s  ({n} timed updates)")
-    compare_with_sb3(args.updates, args.warmup)
+    compare_with_sb3(args.env, 1000, args.train_steps, args.rounds)
 
 
 if __name__ == "__main__":
