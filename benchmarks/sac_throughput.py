@@ -35,6 +35,11 @@ CASES = {
         1,
         "compact",
     ),
+    "pixels paper (32x32x3 + proprio 18)": (
+        spaces.Dict({"pixels": spaces.Box(0, 255, (32, 32, 3), np.uint8), "proprio": PROPRIO}),
+        1,
+        "paper",
+    ),
     "pixels drq (84x84x9, 3 frames)": (
         spaces.Dict({"pixels": spaces.Box(0, 255, (84, 84, 9), np.uint8)}),
         3,

@@ -14,6 +14,7 @@ from torch import distributions as D
 from dexsac.agents.networks import (
     Actor,
     CompactEncoder,
+    PaperEncoder,
     DrQEncoder,
     MaxPool2x2,
     TwinQ,
@@ -125,7 +126,14 @@ def test_fast_max_pool_equals_max_pool2d(side):
 
 
 def test_encoder_presets_output_sizes():
-    assert CompactEncoder(3, 32)(torch.zeros(2, 3, 32, 32)).shape == (2, CompactEncoder(3, 32).repr_dim)
+    compact = CompactEncoder(3, 32)
+    assert compact.repr_dim == 8 * 8 * 8
+    assert compact(torch.zeros(2, 3, 32, 32)).shape == (2, compact.repr_dim)
+    odd = CompactEncoder(3, 33)  # 33 -> 17 -> 9
+    assert odd(torch.zeros(1, 3, 33, 33)).shape == (1, odd.repr_dim) == (1, 8 * 9 * 9)
+    paper = PaperEncoder(3, 32)
+    assert paper.repr_dim == 4 * 8 * 8  # the SAC paper's two 4-filter convs with 2x2 pooling
+    assert paper(torch.zeros(2, 3, 32, 32)).shape == (2, paper.repr_dim)
     drq = DrQEncoder(9, 84)
     assert drq.repr_dim == 32 * 35 * 35
     assert drq(torch.zeros(1, 9, 84, 84)).shape == (1, drq.repr_dim)

@@ -74,8 +74,8 @@ class MaxPool2x2(nn.Module):
         )
 
 
-class CompactEncoder(nn.Module):
-    """The SAC paper's image encoder, sized for CPUs: two 3x3 SAME convs, each followed by 2x2 max-pool.
+class PaperEncoder(nn.Module):
+    """The SAC paper's image encoder: two 3x3 SAME convs, each followed by 2x2 max-pool.
 
     The paper's four filters: for 32x32 inputs the flattened output is 4 x 8 x 8 = 256 values.
     """
@@ -93,6 +93,31 @@ class CompactEncoder(nn.Module):
             nn.Flatten(),
         )
         self.repr_dim = filters * (image_size // 4) ** 2
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.convs(x)
+
+
+class CompactEncoder(nn.Module):
+    """The CPU preset: the paper's scale (32x32 images, two 3x3 convs, a few filters) without pooling.
+
+    Each conv strides by 2 instead of being followed by a 2x2 max-pool (DrQ's first layer
+    does the same), so the first conv computes a quarter of the outputs and no pooling
+    pass or its backward remain: on a CPU core the paper's encoder costs about three times
+    as much per update (benchmarks/sac_throughput.py). 32x32 -> 16x16 -> 8x8 x filters.
+    """
+
+    def __init__(self, in_channels: int, image_size: int, filters: int = 8):
+        super().__init__()
+        self.convs = nn.Sequential(
+            nn.Conv2d(in_channels, filters, 3, stride=2, padding=1),
+            nn.ReLU(),
+            nn.Conv2d(filters, filters, 3, stride=2, padding=1),
+            nn.ReLU(),
+            nn.Flatten(),
+        )
+        side = (image_size + 1) // 2
+        self.repr_dim = filters * ((side + 1) // 2) ** 2
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.convs(x)
@@ -121,7 +146,7 @@ class DrQEncoder(nn.Module):
         return self.convs(x)
 
 
-CONV_ENCODERS = {"compact": CompactEncoder, "drq": DrQEncoder}
+CONV_ENCODERS = {"compact": CompactEncoder, "paper": PaperEncoder, "drq": DrQEncoder}
 
 
 class ObservationEncoder(nn.Module):
@@ -169,7 +194,8 @@ class ObservationEncoder(nn.Module):
     def forward(self, obs: torch.Tensor | dict[str, torch.Tensor]) -> torch.Tensor:
         if not self.pixels:
             return obs.float().flatten(1)
-        pixels = preprocess_pixels(obs["pixels"]).contiguous(memory_format=torch.channels_last)
+        # NHWC while still uint8: a quarter of the bytes to move; .float() keeps the layout.
+        pixels = preprocess_pixels(obs["pixels"].contiguous(memory_format=torch.channels_last))
         features = self.project(self.conv(pixels))
         if self.proprio_dim:
             features = torch.cat([features, obs["proprio"].float().flatten(1)], dim=1)

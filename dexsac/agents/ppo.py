@@ -101,7 +101,7 @@ class PPOConfig:
     init_log_std: float = 0.0
     """Initial log-std of the Gaussian policy (a learned, state-independent parameter)."""
     encoder: str = "compact"
-    """Pixel encoder preset from networks.py: "compact" (SAC paper, CPUs) or "drq" (DrQ-v2, GPUs)."""
+    """Pixel encoder preset from networks.py: "compact" (CPUs), "paper" (the SAC paper's) or "drq" (GPUs)."""
     feature_dim: int = 50
     """Width of the encoder's Linear-LayerNorm-tanh projection; 0 feeds raw conv features."""
 

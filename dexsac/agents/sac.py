@@ -58,10 +58,10 @@ class SACConfig:
     """Update actor and alpha every N critic updates (DrQ/SAC-AE use 2)."""
     target_update_every: int = 1
     """Polyak-update the targets every N critic updates (SAC-AE uses 2)."""
-    encoder: Literal["compact", "drq"] = "compact"
-    """Pixel encoder preset: "compact" (SAC paper, CPUs) or "drq" (DrQ-v2, GPUs)."""
+    encoder: Literal["compact", "paper", "drq"] = "compact"
+    """Pixel encoder preset: "compact" (CPUs: the paper's scale, strided), "paper" (the SAC paper's), "drq" (GPUs)."""
     encoder_filters: int | None = None
-    """Filters per conv layer; None keeps the preset's (compact 4, drq 32)."""
+    """Filters per conv layer; None keeps the preset's (compact 8, paper 4, drq 32)."""
     feature_dim: int = 50
     """Width of the encoder's Linear-LayerNorm-tanh projection (SAC-AE); 0 feeds raw conv features."""
     encoder_tau: float = 0.05
