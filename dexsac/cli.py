@@ -243,6 +243,7 @@ def main(argv: list[str] | None = None) -> int:
     # make_env's render probe of an env that cannot render makes Gymnasium warn, in yellow, before
     # our one-line error says the same.
     warnings.filterwarnings("ignore", message=r".*initialised with render_mode=.* not in the possible render_modes")
+    args = None
     try:
         args = build_parser().parse_args(argv)
         COMMANDS[args.command](args)
@@ -251,7 +252,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"dexsac: error: {message}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("dexsac: interrupted (a run continues from its latest checkpoint with --resume)", file=sys.stderr)
+        command = getattr(args, "command", None)
+        hint = {
+            "train": "the run continues from its latest checkpoint with --resume",
+            "compare": "rerun the same command: finished runs are reused, the others resume",
+        }.get(command, "nothing was lost")
+        print(f"dexsac: interrupted ({hint})", file=sys.stderr)
         return 130
     return 0
 
