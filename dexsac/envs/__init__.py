@@ -58,12 +58,20 @@ def make_env(
     """Make `env_id` serving `obs` ("state" or "pixels"); ValueError on bad input."""
     if obs not in OBS_MODES:
         raise ValueError(f"unknown obs mode {obs!r}; choose one of {', '.join(OBS_MODES)}")
-    _check_env_id(env_id)
+    robosuite = env_id.startswith("robosuite:")  # robosuite:TASK[:ROBOT]; README "robosuite"
+    if not robosuite:
+        _check_env_id(env_id)
     image_size = DEFAULT_IMAGE_SIZE if image_size is None else int(image_size)
     frame_stack = DEFAULT_FRAME_STACK if frame_stack is None else int(frame_stack)
     if image_size < 8:
         raise ValueError(f"image_size must be >= 8, got {image_size}")
-    if is_valve(env_id):
+    if robosuite:  # imported here only: the core package never imports robosuite
+        from dexsac.envs.robosuite_env import make_robosuite_env
+
+        env = make_robosuite_env(
+            env_id, obs, render_mode=render_mode, image_size=image_size, frame_stack=frame_stack, **kwargs
+        )
+    elif is_valve(env_id):
         env = gym.make(
             env_id, obs_mode=obs, render_mode=render_mode, image_size=image_size, frame_stack=frame_stack, **kwargs
         )
