@@ -1,0 +1,220 @@
+"""dexsac's three-spoke valve as a robosuite object and task, for robosuite's robots and hands.
+
+`ValveObject` is models/valve/valve_robosuite.xml (valve.xml's geometry) as a MujocoXMLObject;
+`ValveTurn` puts it on robosuite's table in front of a robot. Importing this module registers
+ValveTurn with robosuite (its metaclass does), so ``robosuite.make("ValveTurn", robots="PandaDexRH")``
+and ``make_env("robosuite:ValveTurn:PandaDexRH")`` build it. Success is dexsac's valve task's:
+|wrapped angle error| < 0.1 rad, from start 0 to target pi by default.
+
+Needs robosuite (``pip install 'dexsac[robosuite]'``); the core package never imports this module.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from importlib import resources
+
+import numpy as np
+from robosuite.environments.manipulation.manipulation_env import ManipulationEnv
+from robosuite.models.arenas import TableArena
+from robosuite.models.objects import MujocoXMLObject
+from robosuite.models.tasks import ManipulationTask
+from robosuite.utils.observables import Observable, sensor
+
+from dexsac.envs.valve import FIXED_START, FIXED_TARGET, SUCCESS_THRESHOLD, wrap_angle
+
+VALVE_XML = str(resources.files("dexsac.models").joinpath("valve/valve_robosuite.xml"))
+
+# --- the scene (one place for its numbers) ------------------------------------------------
+TABLE_FULL_SIZE = (0.8, 0.8, 0.05)
+TABLE_OFFSET = (0.0, 0.0, 0.8)  # the table top's centre, as in robosuite's Lift
+VALVE_XY = (0.0, 0.0)  # on the table top's centre: under the hand at the robot's reset pose
+TARGET_MARKER_RADIUS = 0.052  # m from the axis, on the base (see valve_robosuite.xml)
+# A camera above the table, behind the valve from the robot's side, looking down at the hub:
+# the spokes and the red one's direction are visible past the hand.
+PIXEL_CAMERA = "valveview"
+PIXEL_CAMERA_POS = (0.28, 0.0, 1.25)
+PIXEL_CAMERA_LOOKAT = (0.0, 0.0, 0.85)
+# robosuite runs 20 Hz; 200 steps = 10 s, the same order as dexsac's own 8 s episodes.
+HORIZON = 200
+
+
+@dataclass(frozen=True)
+class ValveRewardConfig:
+    """Weights of the named reward terms (dexsac's valve task, plus a reach term for an arm)."""
+
+    angle_error: float = -5.0  # x |wrapped error| (rad)
+    reach: float = -1.0  # x distance (m) from the hand's grip site to the valve's hub top
+    near_target: float = 10.0  # x [|error| < near_threshold]
+    at_target: float = 50.0  # x [|error| < SUCCESS_THRESHOLD]
+    near_threshold: float = 0.25  # rad
+
+
+def reward_terms(error: float, reach_distance: float, cfg: ValveRewardConfig) -> dict[str, float]:
+    """Each reward term, weighted; the dense reward is their sum."""
+    return {
+        "angle_error": cfg.angle_error * abs(error),
+        "reach": cfg.reach * reach_distance,
+        "near_target": cfg.near_target * float(abs(error) < cfg.near_threshold),
+        "at_target": cfg.at_target * float(abs(error) < SUCCESS_THRESHOLD),
+    }
+
+
+def look_at_quat(pos, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """(w, x, y, z) of a MuJoCo camera at `pos` looking at `target` (cameras look along their -z)."""
+    back = np.asarray(pos, float) - np.asarray(target, float)
+    z = back / np.linalg.norm(back)
+    x = np.cross(up, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    m = np.stack([x, y, z], axis=1)  # columns: the camera's axes in world coordinates
+    w = np.sqrt(max(1e-12, 1.0 + m[0, 0] + m[1, 1] + m[2, 2])) / 2
+    return np.array([w, (m[2, 1] - m[1, 2]) / (4 * w), (m[0, 2] - m[2, 0]) / (4 * w), (m[1, 0] - m[0, 1]) / (4 * w)])
+
+
+class ValveObject(MujocoXMLObject):
+    """The valve: a fixed base and a body on a damped vertical hinge (no free joint)."""
+
+    def __init__(self, name: str = "valve"):
+        super().__init__(VALVE_XML, name=name, joints=None, obj_type="all", duplicate_collision_geoms=True)
+        self.hinge_joint = self.naming_prefix + "hinge"
+        self.valve_body = self.naming_prefix + "valve"
+        self.hub_top_geom = self.naming_prefix + "hub_top"
+        self.target_geom = self.naming_prefix + "target"
+
+
+class ValveTurn(ManipulationEnv):
+    """Turn the valve until its red spoke points at the target direction.
+
+    Args beyond ManipulationEnv's: `start` ("fixed": the valve starts at 0; "random": uniform on
+    the circle), `target_angle` (rad, pi by default), `reward_shaping` (True: the dense sum of
+    `reward_terms`; False: 1 on success, else 0), `reward_config`.
+    Object observables (modality "object", so in "object-state"): valve_angle_cos_sin (2),
+    valve_angle_error (1), hub_to_eef_pos (3).
+    """
+
+    # The adapter (dexsac.envs.robosuite_env) reads these when the caller gives none.
+    DEFAULT_PIXEL_CAMERA = PIXEL_CAMERA
+    DEFAULT_HORIZON = HORIZON
+
+    def __init__(
+        self,
+        robots,
+        *,
+        start: str = "fixed",
+        target_angle: float = FIXED_TARGET,
+        reward_shaping: bool = True,
+        reward_config: ValveRewardConfig | None = None,
+        use_object_obs: bool = True,
+        camera_names=PIXEL_CAMERA,
+        camera_heights: int = 84,
+        camera_widths: int = 84,
+        horizon: int = HORIZON,
+        **kwargs,
+    ):
+        if start not in ("fixed", "random"):
+            raise ValueError(f"unknown valve start {start!r}; choose 'fixed' or 'random'")
+        self.start = start
+        self.target_angle = float(target_angle)
+        self.reward_shaping = reward_shaping
+        self.reward_config = reward_config or ValveRewardConfig()
+        self.use_object_obs = use_object_obs
+        self.table_offset = np.array(TABLE_OFFSET)
+        kwargs.setdefault("initialization_noise", "default")  # the robot's own joint noise, as in Lift
+        super().__init__(
+            robots=robots,
+            camera_names=camera_names,
+            camera_heights=camera_heights,
+            camera_widths=camera_widths,
+            horizon=horizon,
+            **kwargs,
+        )
+
+    # --- model ---------------------------------------------------------------------------
+    def _load_model(self):
+        super()._load_model()
+        robot = self.robots[0].robot_model
+        robot.set_base_xpos(robot.base_xpos_offset["table"](TABLE_FULL_SIZE[0]))
+        arena = TableArena(table_full_size=TABLE_FULL_SIZE, table_offset=TABLE_OFFSET)
+        arena.set_origin([0, 0, 0])
+        arena.set_camera(PIXEL_CAMERA, PIXEL_CAMERA_POS, look_at_quat(PIXEL_CAMERA_POS, PIXEL_CAMERA_LOOKAT))
+        self.valve = ValveObject()
+        self.valve.get_obj().set("pos", f"{VALVE_XY[0]} {VALVE_XY[1]} {TABLE_OFFSET[2]}")
+        self.model = ManipulationTask(
+            mujoco_arena=arena, mujoco_robots=[r.robot_model for r in self.robots], mujoco_objects=self.valve
+        )
+
+    def _setup_references(self):
+        super()._setup_references()
+        self.valve_qpos_addr = self.sim.model.get_joint_qpos_addr(self.valve.hinge_joint)
+        self.valve_qvel_addr = self.sim.model.get_joint_qvel_addr(self.valve.hinge_joint)
+        self.hub_top_geom_id = self.sim.model.geom_name2id(self.valve.hub_top_geom)
+        self.target_geom_id = self.sim.model.geom_name2id(self.valve.target_geom)
+
+    def _setup_observables(self):
+        observables = super()._setup_observables()
+        if not self.use_object_obs:
+            return observables
+        modality = "object"
+
+        @sensor(modality=modality)
+        def valve_angle_cos_sin(obs_cache):
+            angle = self.valve_angle
+            return np.array([np.cos(angle), np.sin(angle)])
+
+        @sensor(modality=modality)
+        def valve_angle_error(obs_cache):
+            return np.array([self.angle_error])
+
+        @sensor(modality=modality)
+        def hub_to_eef_pos(obs_cache):
+            return -self._hand_to_hub()
+
+        for s in (valve_angle_cos_sin, valve_angle_error, hub_to_eef_pos):
+            observables[s.__name__] = Observable(name=s.__name__, sensor=s, sampling_rate=self.control_freq)
+        return observables
+
+    def _reset_internal(self):
+        super()._reset_internal()
+        if self.deterministic_reset:  # restoring a saved state: keep its valve angle
+            return
+        start = FIXED_START if self.start == "fixed" else self.rng.uniform(-np.pi, np.pi)
+        self.sim.data.qpos[self.valve_qpos_addr] = start
+        self.sim.data.qvel[self.valve_qvel_addr] = 0.0
+        self.sim.model.geom_pos[self.target_geom_id][:2] = TARGET_MARKER_RADIUS * np.array(
+            [np.cos(self.target_angle), np.sin(self.target_angle)]
+        )
+        half = self.target_angle / 2
+        self.sim.model.geom_quat[self.target_geom_id] = [np.cos(half), 0.0, 0.0, np.sin(half)]
+        self.sim.forward()
+
+    # --- task ------------------------------------------------------------------------------
+    @property
+    def valve_angle(self) -> float:
+        return float(wrap_angle(self.sim.data.qpos[self.valve_qpos_addr]))
+
+    @property
+    def angle_error(self) -> float:
+        """Signed, wrapped: how far (and which way) the valve still has to turn."""
+        return float(wrap_angle(self.target_angle - self.sim.data.qpos[self.valve_qpos_addr]))
+
+    def _hand_to_hub(self) -> np.ndarray:
+        return self._gripper_to_target(
+            gripper=self.robots[0].gripper, target=self.valve.hub_top_geom, target_type="geom"
+        )
+
+    def reward_terms(self) -> dict[str, float]:
+        return reward_terms(self.angle_error, float(np.linalg.norm(self._hand_to_hub())), self.reward_config)
+
+    def reward(self, action=None) -> float:
+        if not self.reward_shaping:
+            return float(self._check_success())
+        return float(sum(self.reward_terms().values()))
+
+    def _check_success(self) -> bool:
+        return bool(abs(self.angle_error) < SUCCESS_THRESHOLD)
+
+    def task_info(self) -> dict:
+        """What the dexsac adapter adds to each step's info (the valve task's own keys)."""
+        error = self.angle_error
+        return {"angle_error": error, "valve_angle": self.valve_angle, "score": 1.0 - abs(error) / np.pi}
