@@ -49,11 +49,16 @@ def _quiet(record: logging.LogRecord) -> bool:
     return record.levelno >= logging.WARNING and not any(part in message for part in _IMPORT_NOISE)
 
 
-def import_robosuite():
-    """Import robosuite (and ValveTurn, so robosuite can make it), without its import chatter."""
+def quiet_robosuite_logs() -> None:
+    """Keep robosuite's warnings and errors, drop its info lines and its import-time notices."""
     logger = logging.getLogger("robosuite_logs")
     if _quiet not in logger.filters:
         logger.addFilter(_quiet)
+
+
+def import_robosuite():
+    """Import robosuite (and ValveTurn, so robosuite can make it), without its import chatter."""
+    quiet_robosuite_logs()
     load_torch_compiler_first()  # robosuite may open a GL context; torch's compiler must come first
     try:
         import robosuite
@@ -105,7 +110,7 @@ class RobosuiteEnv(gym.Env):
         image_size: int = 84,
         frame_stack: int = 1,
         camera_names: str | list[str] | None = None,
-        render_camera: str = DEFAULT_RENDER_CAMERA,
+        render_camera: str | None = None,
         horizon: int | None = None,
         fast_render: bool = True,
         hard_reset: bool = False,
@@ -128,6 +133,8 @@ class RobosuiteEnv(gym.Env):
         if camera_names is None:
             camera_names = getattr(task_cls, "DEFAULT_PIXEL_CAMERA", DEFAULT_PIXEL_CAMERA)
         self.camera_names = [camera_names] if isinstance(camera_names, str) else list(camera_names)
+        if render_camera is None:
+            render_camera = getattr(task_cls, "DEFAULT_RENDER_CAMERA", DEFAULT_RENDER_CAMERA)
         if horizon is None:
             horizon = getattr(task_cls, "DEFAULT_HORIZON", DEFAULT_HORIZON)
         self.task, self.robots, self.obs_mode, self.render_mode = task, robots, obs_mode, render_mode

@@ -15,13 +15,18 @@ from dataclasses import dataclass
 from importlib import resources
 
 import numpy as np
-from robosuite.environments.manipulation.manipulation_env import ManipulationEnv
-from robosuite.models.arenas import TableArena
-from robosuite.models.objects import MujocoXMLObject
-from robosuite.models.tasks import ManipulationTask
-from robosuite.utils.observables import Observable, sensor
 
-from dexsac.envs.valve import FIXED_START, FIXED_TARGET, SUCCESS_THRESHOLD, wrap_angle
+from dexsac.envs.robosuite_env import quiet_robosuite_logs
+
+quiet_robosuite_logs()  # before robosuite's first import prints its notices
+
+from robosuite.environments.manipulation.manipulation_env import ManipulationEnv  # noqa: E402
+from robosuite.models.arenas import TableArena  # noqa: E402
+from robosuite.models.objects import MujocoXMLObject  # noqa: E402
+from robosuite.models.tasks import ManipulationTask  # noqa: E402
+from robosuite.utils.observables import Observable, sensor  # noqa: E402
+
+from dexsac.envs.valve import FIXED_START, FIXED_TARGET, SUCCESS_THRESHOLD, wrap_angle  # noqa: E402
 
 VALVE_XML = str(resources.files("dexsac.models").joinpath("valve/valve_robosuite.xml"))
 
@@ -33,8 +38,12 @@ TARGET_MARKER_RADIUS = 0.052  # m from the axis, on the base (see valve_robosuit
 # A camera above the table, behind the valve from the robot's side, looking down at the hub:
 # the spokes and the red one's direction are visible past the hand.
 PIXEL_CAMERA = "valveview"
-PIXEL_CAMERA_POS = (0.28, 0.0, 1.25)
-PIXEL_CAMERA_LOOKAT = (0.0, 0.0, 0.85)
+PIXEL_CAMERA_POS = (0.22, 0.0, 1.12)
+PIXEL_CAMERA_LOOKAT = (-0.02, 0.0, 0.88)
+# Videos and the README picture: three-quarter view of the valve and the hand, the robot behind.
+RENDER_CAMERA = "valve_closeup"
+RENDER_CAMERA_POS = (0.45, -0.40, 1.22)
+RENDER_CAMERA_LOOKAT = (-0.02, 0.0, 0.93)
 # robosuite runs 20 Hz; 200 steps = 10 s, the same order as dexsac's own 8 s episodes.
 HORIZON = 200
 
@@ -95,6 +104,7 @@ class ValveTurn(ManipulationEnv):
 
     # The adapter (dexsac.envs.robosuite_env) reads these when the caller gives none.
     DEFAULT_PIXEL_CAMERA = PIXEL_CAMERA
+    DEFAULT_RENDER_CAMERA = RENDER_CAMERA
     DEFAULT_HORIZON = HORIZON
 
     def __init__(
@@ -137,7 +147,11 @@ class ValveTurn(ManipulationEnv):
         robot.set_base_xpos(robot.base_xpos_offset["table"](TABLE_FULL_SIZE[0]))
         arena = TableArena(table_full_size=TABLE_FULL_SIZE, table_offset=TABLE_OFFSET)
         arena.set_origin([0, 0, 0])
-        arena.set_camera(PIXEL_CAMERA, PIXEL_CAMERA_POS, look_at_quat(PIXEL_CAMERA_POS, PIXEL_CAMERA_LOOKAT))
+        for name, pos, lookat in (
+            (PIXEL_CAMERA, PIXEL_CAMERA_POS, PIXEL_CAMERA_LOOKAT),
+            (RENDER_CAMERA, RENDER_CAMERA_POS, RENDER_CAMERA_LOOKAT),
+        ):
+            arena.set_camera(name, pos, look_at_quat(pos, lookat))
         self.valve = ValveObject()
         self.valve.get_obj().set("pos", f"{VALVE_XY[0]} {VALVE_XY[1]} {TABLE_OFFSET[2]}")
         self.model = ManipulationTask(
@@ -218,3 +232,90 @@ class ValveTurn(ManipulationEnv):
         """What the dexsac adapter adds to each step's info (the valve task's own keys)."""
         error = self.angle_error
         return {"angle_error": error, "valve_angle": self.valve_angle, "score": 1.0 - abs(error) / np.pi}
+
+
+class ScriptedPush:
+    """A hand-written arm motion that turns the valve by pushing a spoke (no learning): the sanity check.
+
+    For robots whose first three actions are an OSC_POSE position delta (robosuite's default for its
+    arms: action 1 moves the target 0.05 m). The hand opens, hovers between two spokes, lowers its
+    lowest finger to spoke height, then sweeps around the axis, sweeping the spoke ahead of it.
+    Call it with the robosuite env (``RobosuiteEnv.robosuite_env``) for each step's action.
+    """
+
+    RADIUS = 0.075  # m from the axis: on the spokes (they reach 0.094 m)
+    START = np.deg2rad(60)  # between the spokes at 0 and 120 degrees
+    SWEEP = np.deg2rad(-150)  # ... pushing the spoke at 0 ahead of it (it leads the hand by about 35 degrees)
+    PHASES = (("hover", 40), ("lower", 40), ("sweep", 120))
+    MAX_DELTA = 0.05  # m per step at action 1 (robosuite's OSC_POSE output_max)
+
+    def __init__(self, env: ValveTurn):
+        data, model = env.sim.data, env.sim.model
+        gripper = env.robots[0].gripper
+        gripper = gripper["right"] if isinstance(gripper, dict) else gripper
+        self.grip_site = gripper.important_sites["grip_site"]
+        hand = [
+            i for i in range(model._model.ngeom)
+            if (model.geom_id2name(i) or "").startswith(gripper.naming_prefix) and model._model.geom_contype[i]
+        ]
+        lowest = min(data._data.geom_xpos[i][2] for i in hand)
+        hub_top = data._data.geom_xpos[env.hub_top_geom_id]
+        self.axis = hub_top[:2].copy()
+        self.height = hub_top[2] + (data.get_site_xpos(self.grip_site)[2] - lowest)  # lowest finger at spoke height
+        self.step = 0
+
+    def target(self) -> np.ndarray:
+        steps = [n for _, n in self.PHASES]
+        hover, lower = steps[0], steps[0] + steps[1]
+        angle = self.START + self.SWEEP * min(1.0, max(0, self.step - lower) / steps[2])
+        lift = 0.08 if self.step < hover else 0.0
+        xy = self.axis + self.RADIUS * np.array([np.cos(angle), np.sin(angle)])
+        return np.array([xy[0], xy[1], self.height + lift])
+
+    def __call__(self, env: ValveTurn) -> np.ndarray:
+        action = np.zeros(env.action_dim)
+        action[6:] = -1.0  # the hand (or gripper) open
+        error = self.target() - env.sim.data.get_site_xpos(self.grip_site)
+        action[:3] = np.clip(error / self.MAX_DELTA, -1.0, 1.0)
+        self.step += 1
+        return action
+
+    @classmethod
+    def steps(cls) -> int:
+        return sum(n for _, n in cls.PHASES)
+
+
+def picture(path: str, robot: str = "PandaDexRH", steps=(0, 80, 140, 200)) -> None:
+    """Save the video camera's view at a few steps of the scripted push, side by side."""
+    import cv2
+
+    from dexsac.envs import make_env
+
+    env = make_env(f"robosuite:ValveTurn:{robot}", "pixels", image_size=84, render_mode="rgb_array")
+    obs, info = env.reset(seed=0)
+    script = ScriptedPush(env.unwrapped.robosuite_env)
+    frames = []
+    for step in range(max(steps) + 1):
+        if step in steps:
+            frame = cv2.resize(env.render(), (320, 240), interpolation=cv2.INTER_AREA)
+            frame[-88:-4, -88:-4] = obs["pixels"][..., :3]  # what the policy sees (84 x 84), inset
+            text = f"step {step}  valve {info['valve_angle']:+.2f} rad"
+            cv2.putText(frame, text, (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+            frames.append(frame)
+        if step == max(steps):
+            break
+        obs, _, _, _, info = env.step(script(env.unwrapped.robosuite_env))
+    env.close()
+    grid = np.concatenate([np.concatenate(frames[:2], axis=1), np.concatenate(frames[2:], axis=1)], axis=0)
+    cv2.imwrite(path, cv2.cvtColor(grid, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 9])
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description="Run the scripted push on ValveTurn; save a picture of it.")
+    parser.add_argument("--picture", default="models/valve/valve_robosuite.png")
+    parser.add_argument("--robot", default="PandaDexRH")
+    args = parser.parse_args()
+    picture(args.picture, args.robot)
+    print(f"wrote {args.picture}")
