@@ -1,0 +1,230 @@
+"""robosuite through dexsac: the adapter's contract, the ValveTurn task, and SAC training on it.
+
+Runs in the robosuite venv (.venv-robosuite, README "robosuite"); the core suite, without robosuite,
+skips this file.
+"""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("robosuite")
+
+from dexsac.envs import make_env  # noqa: E402
+from dexsac.envs import robosuite_env  # noqa: E402
+from dexsac.envs.robosuite_env import parse_env_id  # noqa: E402
+from dexsac.envs.robosuite_valve import ScriptedPush  # noqa: E402
+from dexsac.envs.valve import SUCCESS_THRESHOLD  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def door_pixels():
+    env = make_env("robosuite:Door", "pixels", image_size=32, frame_stack=2, render_mode="rgb_array", horizon=20)
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def valve_state():
+    env = make_env("robosuite:ValveTurn:PandaDexRH", "state")
+    yield env
+    env.close()
+
+
+def test_ids_name_task_and_robots_with_panda_by_default():
+    assert parse_env_id("robosuite:Door") == ("Door", ["Panda"])
+    assert parse_env_id("robosuite:ValveTurn:PandaDexRH") == ("ValveTurn", ["PandaDexRH"])
+    assert parse_env_id("robosuite:TwoArmLift:Panda+Sawyer") == ("TwoArmLift", ["Panda", "Sawyer"])
+    for bad in ("robosuite:", "robosuite:Door:", "robosuite:a:b:c"):
+        with pytest.raises(ValueError, match="robosuite id"):
+            parse_env_id(bad)
+
+
+def test_unknown_task_or_robot_is_a_value_error_with_a_suggestion():
+    with pytest.raises(ValueError, match="did you mean Door"):
+        make_env("robosuite:Dor")
+    with pytest.raises(ValueError, match="unknown robosuite robot"):
+        make_env("robosuite:Lift:Pandaa")
+
+
+def test_pixel_spaces_uint8_images_of_the_requested_size_and_proprio(door_pixels):
+    env = door_pixels
+    assert env.observation_space["pixels"].shape == (32, 32, 6)  # 3 channels x 2 stacked frames
+    assert env.observation_space["pixels"].dtype == np.uint8
+    assert env.observation_space["proprio"].shape == (50,)  # Panda's robot0_proprio-state
+    assert env.action_space.shape == (7,)
+    assert np.all(env.action_space.low == -1) and np.all(env.action_space.high == 1)
+    obs, info = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    assert obs["pixels"].dtype == np.uint8 and obs["proprio"].dtype == np.float32
+    assert np.array_equal(obs["pixels"][..., :3], obs["pixels"][..., 3:])  # after reset: one frame in every slot
+    obs, *_ = env.step(env.action_space.sample())
+    assert env.observation_space.contains(obs)
+    assert env.unwrapped.dt == pytest.approx(0.05)  # 1 / control_freq (20 Hz)
+    assert env.unwrapped.model.nq == env.unwrapped.data.qpos.size > 0
+    assert env.render().shape == (360, 480, 3)
+
+
+def test_state_obs_is_proprio_then_object_state():
+    env = make_env("robosuite:Lift", "state", horizon=5)
+    raw = env.unwrapped.robosuite_env.observation_spec()
+    obs, _ = env.reset(seed=0)
+    proprio, objects = raw["robot0_proprio-state"], raw["object-state"]
+    assert env.observation_space.shape == (proprio.size + objects.size,) and obs.dtype == np.float32
+    raw = env.unwrapped.robosuite_env._get_observations(force_update=True)
+    np.testing.assert_allclose(obs, np.concatenate([raw["robot0_proprio-state"], raw["object-state"]]), rtol=1e-6)
+    env.close()
+
+
+def _project(model, data, camera: str, point: np.ndarray, size: int) -> tuple[int, int]:
+    """(row, col) of a world point in an upright image (row 0 at the top) of a MuJoCo camera."""
+    cam = model.camera(camera).id
+    rel = data.cam_xmat[cam].reshape(3, 3).T @ (point - data.cam_xpos[cam])  # camera frame: x right, y up, -z ahead
+    focal = size / 2 / np.tan(np.deg2rad(model.cam_fovy[cam]) / 2)
+    return int(round(size / 2 - focal * rel[1] / -rel[2])), int(round(size / 2 + focal * rel[0] / -rel[2]))
+
+
+def test_pixels_are_upright_the_red_cube_appears_where_the_camera_projects_it():
+    from robosuite.utils.placement_samplers import UniformRandomSampler
+
+    # The cube near the table's front right corner: low and to one side in agentview, far from its mirror image.
+    corner = UniformRandomSampler(
+        name="ObjectSampler", x_range=[0.25, 0.25], y_range=[0.2, 0.2], rotation=0.0, reference_pos=(0, 0, 0.8),
+        z_offset=0.01, ensure_object_boundary_in_range=False,
+    )
+    env = make_env("robosuite:Lift", "pixels", image_size=64, horizon=5, placement_initializer=corner)
+    obs, _ = env.reset(seed=0)
+    rs = env.unwrapped.robosuite_env
+    cube = rs.sim.data.body_xpos[rs.cube_body_id]
+    row, col = _project(env.unwrapped.model, env.unwrapped.data, "agentview", cube, 64)
+    image = obs["pixels"].astype(float)
+    redness = image[..., 0] - image[..., 1:].mean(axis=-1)
+
+    def around(r, c):
+        return redness[max(r - 2, 0) : r + 3, max(c - 2, 0) : c + 3].max()
+
+    assert row > 40, row  # well below the middle row: its mirror image is far away
+    assert around(row, col) > 60, "the cube is not where the camera sees it"
+    assert around(63 - row, col) < 30, "the image is upside down"
+    raw = rs._get_observations(force_update=True)["agentview_image"]  # robosuite's own, OpenGL rows
+    np.testing.assert_array_equal(obs["pixels"], raw[::-1])
+    env.close()
+
+
+def test_the_horizon_is_a_truncation_never_a_termination(door_pixels):
+    env = door_pixels
+    env.reset(seed=0)
+    for step in range(1, env.unwrapped.horizon + 1):
+        _, _, terminated, truncated, _ = env.step(np.zeros(7))
+        assert not terminated
+        assert truncated == (step == 20)
+
+
+def test_is_success_is_in_every_info(door_pixels):
+    env = door_pixels
+    _, info = env.reset(seed=0)
+    assert info["is_success"] is False
+    _, _, _, _, info = env.step(np.zeros(7))
+    assert info["is_success"] == env.unwrapped.robosuite_env._check_success()
+
+
+def _rollout(env, seed: int, steps: int = 8) -> list[np.ndarray]:
+    actions = np.random.default_rng(0).uniform(-1, 1, (steps, *env.action_space.shape))
+    obs, _ = env.reset(seed=seed)
+    trajectory = [obs]
+    for action in actions:
+        obs, *_ = env.step(action)
+        trajectory.append(obs)
+    return trajectory
+
+
+def test_reset_seed_replays_an_episode_exactly_including_robosuite_global_numpy_noise():
+    # Door randomises the door's placement and the arm's joints (env.rng); observation noise is drawn
+    # from numpy's global generator inside robosuite: both must follow reset(seed=...).
+    from robosuite.utils.observables import create_gaussian_noise_corrupter
+
+    def make():
+        env = make_env("robosuite:Door", "state", horizon=50)
+        env.unwrapped.robosuite_env.modify_observable(
+            "robot0_joint_pos", "corrupter", create_gaussian_noise_corrupter(mean=0.0, std=0.01)
+        )
+        return env
+
+    first, second = make(), make()
+    np.random.seed(123)
+    caller_state = np.random.get_state()[1].copy()
+    reference = _rollout(first, seed=7)
+    _rollout(first, seed=8)  # another episode in between must not matter
+    for a, b in zip(reference, _rollout(first, seed=7)):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(reference, _rollout(second, seed=7)):  # nor which env instance runs it
+        np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(reference[0], _rollout(second, seed=8)[0])
+    np.testing.assert_array_equal(np.random.get_state()[1], caller_state)  # the caller's global stream untouched
+    first.close()
+    second.close()
+
+
+def test_fast_render_turns_shadows_multisampling_and_reflections_off(door_pixels):
+    import mujoco
+
+    quality = door_pixels.unwrapped.model.vis.quality
+    assert quality.shadowsize == 0 and quality.offsamples == 0
+    context = door_pixels.unwrapped.robosuite_env.sim._render_context_offscreen
+    assert context.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] == 0
+    env = make_env("robosuite:Lift", "pixels", fast_render=False, horizon=5)
+    assert env.unwrapped.model.vis.quality.shadowsize > 0
+    env.close()
+
+
+def test_valve_turn_builds_for_the_dexterous_hand_and_starts_at_zero_with_target_pi(valve_state):
+    env = valve_state
+    assert env.action_space.shape == (12,)  # Panda OSC_POSE (6) + Inspire hand (6)
+    obs, info = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    assert info["valve_angle"] == pytest.approx(0.0)
+    assert abs(info["angle_error"]) == pytest.approx(np.pi)
+    assert info["is_success"] is False
+    assert env.unwrapped.horizon == 200
+
+
+def test_valve_success_is_dexsacs_wrapped_error_below_threshold(valve_state):
+    env = valve_state
+    env.reset(seed=0)
+    rs = env.unwrapped.robosuite_env
+    for angle, success in ((np.pi - 0.5 * SUCCESS_THRESHOLD, True), (-np.pi + 0.5 * SUCCESS_THRESHOLD, True),
+                           (np.pi - 2 * SUCCESS_THRESHOLD, False)):
+        rs.sim.data.qpos[rs.valve_qpos_addr] = angle
+        rs.sim.forward()
+        assert rs._check_success() is success
+        assert env.unwrapped._info()["is_success"] is success
+
+
+def test_the_valve_turns_when_the_hand_pushes_a_spoke(valve_state):
+    env = valve_state
+    _, info = env.reset(seed=0)
+    script = ScriptedPush(env.unwrapped.robosuite_env)
+    for _ in range(ScriptedPush.steps()):
+        _, reward, _, _, info = env.step(script(env.unwrapped.robosuite_env))
+    assert abs(info["valve_angle"]) > 1.5  # rad; measured about 2.2
+    assert abs(info["angle_error"]) < np.pi - 1.5
+
+
+def test_sac_trains_from_pixels_on_robosuite_lift(tmp_path, monkeypatch):
+    import json
+
+    from dexsac.agents.sac import SACConfig
+    from dexsac.train import TrainConfig, train
+
+    monkeypatch.setattr(robosuite_env, "DEFAULT_HORIZON", 100)  # short episodes: the smoke run sees a few
+    cfg = TrainConfig(
+        env="robosuite:Lift", obs="pixels", steps=300, image_size=32, eval_every=300, eval_episodes=1,
+        out=str(tmp_path / "run"), progress=False, tensorboard=False,
+    )
+    sac = SACConfig(batch_size=32, learning_starts=100, buffer_size=1000, hidden_sizes=(64, 64), feature_dim=32)
+    run_dir = train(cfg, sac)
+    rows = (run_dir / "metrics.csv").read_text().splitlines()
+    header, last = rows[0].split(","), dict(zip(rows[0].split(","), rows[-1].split(",")))
+    assert int(last["step"]) == 300 and last["eval_success_rate"] != "" and float(last["critic_loss"]) >= 0
+    assert "alpha" in header
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["env"]["id"] == "robosuite:Lift" and config["env"]["dt"] == pytest.approx(0.05)
