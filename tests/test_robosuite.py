@@ -110,6 +110,19 @@ def test_pixels_are_upright_the_red_cube_appears_where_the_camera_projects_it():
     env.close()
 
 
+def test_each_env_renders_its_own_camera_when_several_are_alive():
+    # the trainer keeps a training and an evaluation env; robosuite alone would render the first
+    # env's camera in the GL context of the env made last
+    first = make_env("robosuite:Lift", "pixels", image_size=32, horizon=5)
+    before, _ = first.reset(seed=0)
+    second = make_env("robosuite:Door", "pixels", image_size=32, horizon=5)
+    second.reset(seed=0)
+    after, _ = first.reset(seed=0)
+    np.testing.assert_array_equal(before["pixels"], after["pixels"])
+    first.close()
+    second.close()
+
+
 def test_the_horizon_is_a_truncation_never_a_termination(door_pixels):
     env = door_pixels
     env.reset(seed=0)

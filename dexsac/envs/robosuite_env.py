@@ -13,6 +13,8 @@
 - `reset(seed=s)` reseeds robosuite's generator (env.rng, shared with its placement samplers) and a
   private stream for the code in robosuite that draws from numpy's global generator (observation
   noise and delays), so episodes replay exactly without touching the caller's global numpy state.
+- several envs in one process each render in their own OpenGL context (robosuite itself would
+  render every env's camera into the context made last).
 - `fast_render` (default on): shadows, multisampling and reflections off in robosuite's render context:
   they cost most of a frame on a software renderer (benchmarks/robosuite_throughput.py).
 
@@ -210,6 +212,7 @@ class RobosuiteEnv(gym.Env):
             # In place: robosuite's placement samplers hold this same Generator object.
             self._env.rng.bit_generator.state = np.random.default_rng(env_seed).bit_generator.state
             self._np_global_state = np.random.RandomState(global_seed).get_state()
+        self._make_context_current()
         with self._private_global_numpy_random():
             raw = self._env.reset()
         self._tune_renderer()  # a hard reset makes a new render context
@@ -217,6 +220,7 @@ class RobosuiteEnv(gym.Env):
 
     def step(self, action):
         action = self._check_action(action)
+        self._make_context_current()
         with self._private_global_numpy_random():
             raw, reward, done, info = self._env.step(action)
         truncated = self._env.timestep >= self._env.horizon
@@ -227,6 +231,7 @@ class RobosuiteEnv(gym.Env):
         if self.render_mode != "rgb_array":
             return None
         height, width = VIDEO_SIZE
+        self._make_context_current()
         frame = self._env.sim.render(camera_name=self.render_camera, width=width, height=height)
         return np.ascontiguousarray(frame[::-1] if self._flip else frame)
 
@@ -246,6 +251,16 @@ class RobosuiteEnv(gym.Env):
         finally:
             self._np_global_state = np.random.get_state()
             np.random.set_state(outer)
+
+    def _make_context_current(self) -> None:
+        """Make this env's OpenGL context current: robosuite renders into whichever one is.
+
+        robosuite makes its context current once, when it creates it; with a second env in the
+        process (the trainer's evaluation env), the first would render into the second's context.
+        """
+        context = getattr(self._env.sim, "_render_context_offscreen", None)
+        if context is not None:
+            context.gl_ctx.make_current()
 
     def _tune_renderer(self) -> None:
         """Shadows, multisampling and reflections off in the current render context (once per context).
