@@ -324,9 +324,13 @@ def summary_markdown(results: dict) -> str:
                 f"did not solve within {s['steps']} steps."
             )
         else:
+            def sooner(value: float, clock: str) -> str:
+                return f"{top if value < 1 else bottom} solves in less {clock}" if value != 1 else "a tie"
+
             lines.append(
-                f"- {top}/{bottom} ratio of median robot hours: {ratio['robot_hours']:.3g}; "
-                f"of median wall-clock minutes: {ratio['wall_minutes']:.3g} (below 1: {top} solves sooner)."
+                f"- {top}/{bottom} ratio of median robot hours: {ratio['robot_hours']:.3g} "
+                f"({sooner(ratio['robot_hours'], 'robot time')}); of median wall-clock minutes: "
+                f"{ratio['wall_minutes']:.3g} ({sooner(ratio['wall_minutes'], 'wall-clock')})."
             )
     lines += [
         "",

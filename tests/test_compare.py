@@ -132,7 +132,7 @@ def test_summary_medians_spread_and_ratio_of_median_robot_hours_and_wall_clock()
     assert "| sac | state | 3 | 3/3 | 2000 (1000 - 3000) |" in text
     assert "| ppo | state | 3 | 2/3 | 4000 (3000 - not solved) |" in text
     assert "ppo: 1 of 3 seeds not solved within 4000 steps" in text
-    assert "SAC/PPO ratio of median robot hours: 0.5; of median wall-clock minutes: 0.5" in text
+    assert "SAC/PPO ratio of median robot hours: 0.5 (SAC solves in less robot time); of median wall-clock minutes: 0.5 (SAC solves in less wall-clock)" in text
 
 
 def test_ratio_is_not_defined_when_the_median_seed_did_not_solve():
