@@ -121,14 +121,17 @@ class RobosuiteEnv(gym.Env):
     ):
         """`task_kwargs` go to robosuite.make (control_freq, controller_configs, reward_shaping, ...).
 
-        hard_reset False: robosuite reloads its model and renderer at every reset only when True,
-        which costs about a second an episode and is only needed for model-level randomisation.
+        reward_shaping defaults to True here (robosuite's tasks default to their sparse reward, which
+        SAC from a few hundred thousand steps rarely sees). hard_reset False: with True robosuite
+        reloads its model and renderer at every reset (Door: 1.3 s a reset against 0.02 s), which
+        only model-level randomisation needs.
         """
         if obs_mode not in ("state", "pixels"):
             raise ValueError(f"unknown obs_mode {obs_mode!r}; choose 'state' or 'pixels'")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"unsupported render_mode {render_mode!r}; only 'rgb_array' renders headless")
         robosuite = import_robosuite()
+        task_kwargs.setdefault("reward_shaping", True)
         robots = [robots] if isinstance(robots, str) else list(robots)
         _check_names(robosuite, task, robots)
         task_cls = robosuite.environments.base.REGISTERED_ENVS[task]
