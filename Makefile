@@ -5,10 +5,12 @@ PY     := $(VENV)/bin/python
 PIP    := $(VENV)/bin/pip
 # The pinned pair lies on this project's machines' disk; pip takes it from there.
 TORCH  := torch==2.14.1 torchvision==0.29.1
-# Two cores: one torch thread per process leaves the other core to MuJoCo / workers.
+# Two cores: one torch thread per process by default leaves the other core to MuJoCo / workers;
+# `make train`, alone on the machine, asks for two.
 export OMP_NUM_THREADS ?= 1
 
-STEPS ?= 20000
+# State SAC on the valve: ~8 minutes on 2 cores (SAC solved it in 35k-47.5k steps over 3 seeds).
+STEPS ?= 50000
 OUT   ?= runs/make-train
 
 .PHONY: train test bench install clean
@@ -23,8 +25,10 @@ $(VENV)/.installed: pyproject.toml
 install: $(VENV)/.installed
 
 train: install
+	@if [ -f $(OUT)/metrics.csv ]; then echo "$(OUT) holds a run: continuing it (rm -r $(OUT) to start over)"; fi
 	$(VENV)/bin/dexsac train --algo sac --obs state --env dexsac/ValveTurnFixed-v0 \
-		--steps $(STEPS) --seed 0 --out $(OUT) --eval-every 5000 --eval-episodes 5
+		--steps $(STEPS) --seed 0 --out $(OUT) --eval-every 5000 --eval-episodes 10 --torch-threads 2 \
+		$$(test -f $(OUT)/metrics.csv && echo --resume)
 	$(VENV)/bin/dexsac eval $(OUT) --episodes 3 --video $(OUT)/videos/eval.mp4 --json $(OUT)/eval.json
 
 test: install
