@@ -28,15 +28,6 @@ SMALL = dict(hidden_sizes=(16, 16), feature_dim=16, num_steps=8, num_minibatches
 METRICS = {"policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "explained_variance", "lr"}
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
-    yield
-    torch.set_num_threads(previous)
-
-
 def pixel_space(side: int = 16) -> spaces.Dict:
     return spaces.Dict(
         {

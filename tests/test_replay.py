@@ -13,14 +13,6 @@ SIDE = 4
 ACTION_SPACE = spaces.Box(-1.0, 1.0, (2,), np.float32)
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 def pixel_space(frame_stack: int, proprio: bool = True) -> spaces.Dict:
     parts = {"pixels": spaces.Box(0, 255, (SIDE, SIDE, 3 * frame_stack), np.uint8)}
     if proprio:

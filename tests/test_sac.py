@@ -28,15 +28,6 @@ ACTIONS = spaces.Box(-1.0, 1.0, (3,), np.float32)
 SMALL = dict(hidden_sizes=(32, 32), batch_size=16, feature_dim=16)
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
-    yield
-    torch.set_num_threads(previous)
-
-
 def pixel_space(proprio: bool, side: int = 16, channels: int = 3) -> spaces.Dict:
     parts = {"pixels": spaces.Box(0, 255, (side, side, channels), np.uint8)}
     if proprio:
