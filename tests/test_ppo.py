@@ -22,6 +22,7 @@ from dexsac.agents.ppo import (
     train_ppo_minimal,
     value_loss,
 )
+from dexsac.evaluate import evaluate as evaluate_policy
 
 ACTIONS = spaces.Box(-1.0, 1.0, (3,), np.float32)
 SMALL = dict(hidden_sizes=(16, 16), feature_dim=16, num_steps=8, num_minibatches=4, update_epochs=2)
@@ -310,16 +311,8 @@ def test_vector_env_choice_respects_the_cores():
 
 
 def evaluate_deterministic(agent: PPO, env: gym.Env, episodes: int, seed: int) -> float:
-    returns = []
-    for episode in range(episodes):
-        obs, _ = env.reset(seed=seed + episode)
-        total, done = 0.0, False
-        while not done:
-            obs, reward, terminated, truncated, _ = env.step(agent.act(obs, deterministic=True))
-            total += float(reward)
-            done = terminated or truncated
-        returns.append(total)
-    return float(np.mean(returns))
+    """Mean return of deterministic episodes: dexsac's own evaluation, as the trainer runs it."""
+    return evaluate_policy(agent, env, episodes, seed)["mean_return"]
 
 
 @pytest.mark.slow

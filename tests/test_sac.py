@@ -22,6 +22,7 @@ from dexsac.agents.networks import (
     tanh_gaussian_log_prob,
 )
 from dexsac.agents.sac import SAC, SACConfig, soft_update
+from dexsac.evaluate import evaluate as evaluate_policy
 from dexsac.replay import Batch, ReplayBuffer
 
 ACTIONS = spaces.Box(-1.0, 1.0, (3,), np.float32)
@@ -244,16 +245,8 @@ def test_sac_learns_from_replay_buffer_batches():
 
 
 def evaluate(agent: SAC, env, episodes: int, seed: int) -> float:
-    returns = []
-    for episode in range(episodes):
-        obs, _ = env.reset(seed=seed + episode)
-        done, total = False, 0.0
-        while not done:
-            obs, reward, terminated, truncated, _ = env.step(agent.act(obs, deterministic=True))
-            total += float(reward)
-            done = terminated or truncated
-        returns.append(total)
-    return float(np.mean(returns))
+    """Mean return of deterministic episodes: dexsac's own evaluation, as the trainer runs it."""
+    return evaluate_policy(agent, env, episodes, seed)["mean_return"]
 
 
 def train_pendulum(seed: int, steps: int = 15_000, threshold: float = -250.0) -> tuple[float, int]:
