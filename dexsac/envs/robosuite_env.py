@@ -31,6 +31,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from dexsac.envs.actions import check_action
 from dexsac.envs.pixels import FrameStack
 from dexsac.envs.rendering import load_torch_compiler_first
 
@@ -222,7 +223,7 @@ class RobosuiteEnv(gym.Env):
         return self._observation(raw, reset=True), self._info()
 
     def step(self, action):
-        action = self._check_action(action)
+        action = check_action(action, self.action_space)
         self._make_context_current()
         with self._private_global_numpy_random():
             raw, reward, done, info = self._env.step(action)
@@ -283,18 +284,6 @@ class RobosuiteEnv(gym.Env):
         context._set_mujoco_context_and_buffers()
         context.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         self._tuned_context = context
-
-    def _check_action(self, action) -> np.ndarray:
-        shape = self.action_space.shape
-        try:
-            action = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"action must be an array of {shape[0]} numbers, got {action!r}") from None
-        if action.shape != shape:
-            raise ValueError(f"action must have shape {shape}, got {action.shape}")
-        if not np.all(np.isfinite(action)):
-            raise ValueError(f"action has NaN or infinite values at {np.flatnonzero(~np.isfinite(action)).tolist()}")
-        return np.clip(action, self.action_space.low, self.action_space.high)
 
     def _frame(self, raw) -> np.ndarray:
         images = [raw[f"{camera}_image"] for camera in self.camera_names]

@@ -15,6 +15,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from dexsac.envs.actions import check_action
 from dexsac.envs.pixels import FrameStack
 from dexsac.envs.rendering import import_mujoco, make_renderer
 
@@ -182,7 +183,7 @@ class ValveTurnEnv(gym.Env):
         return self._observation(reset=True), self._info()
 
     def step(self, action):
-        action = self._check_action(action)
+        action = check_action(action, self.action_space, JOINTS)
         # Targets move towards the commanded pose no faster than MAX_JOINT_SPEED (ROBEL).
         desired = RESET_POSE + action * ACTION_SCALE
         change = np.clip(desired - self._joint_target, -self._max_target_change, self._max_target_change)
@@ -216,18 +217,6 @@ class ValveTurnEnv(gym.Env):
         self._pixel_renderer = self._video_renderer = None
 
     # --- helpers -----------------------------------------------------------------------
-    def _check_action(self, action) -> np.ndarray:
-        try:
-            action = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"action must be an array of {N_JOINTS} numbers, got {action!r}") from None
-        if action.shape != (N_JOINTS,):
-            raise ValueError(f"action must have shape ({N_JOINTS},), got {action.shape}")
-        if not np.all(np.isfinite(action)):
-            bad = [JOINTS[i] for i in np.flatnonzero(~np.isfinite(action))]
-            raise ValueError(f"action has NaN or infinite values for joints {', '.join(bad)}")
-        return np.clip(action, -1.0, 1.0)
-
     def pixel_frame(self) -> np.ndarray:
         """The palm camera's current RGB frame (image_size x image_size)."""
         if self._pixel_renderer is None:
