@@ -71,6 +71,8 @@ class CompareConfig:
     """solved at the first evaluation whose mean return is at least this, instead (envs without success)"""
     stop_when_solved: bool = False
     """end each run at its first evaluation at the threshold (its time to solve is known; saves compute)"""
+    extend: bool = False
+    """allow a larger --steps than DIR's compare.json holds: runs that did not solve continue to the new budget"""
     workers: int | None = None
     """runs at once (default local: cores // torch_threads; ray: as many as the cluster schedules)"""
     backend: Literal["local", "ray"] = "local"
@@ -116,7 +118,7 @@ class CompareConfig:
 
 
 # How runs are executed, not what they compute: these may change when an interrupted compare is rerun.
-EXECUTION_SETTINGS = ("out", "workers", "backend", "ray_address")
+EXECUTION_SETTINGS = ("out", "workers", "backend", "ray_address", "extend")
 
 RUN_COLUMNS = ("step", "wall_time_s", "wall_time_total_s", "robot_time_s", "eval_return", "eval_success_rate")
 
@@ -529,8 +531,13 @@ def _flat_settings(pinned: dict) -> dict:
     return flat
 
 
-def check_compare_dir(out: Path, pinned: dict) -> None:
-    """Write DIR/compare.json, or refuse when it records other settings (results would mix)."""
+def check_compare_dir(out: Path, pinned: dict, extend: bool = False) -> None:
+    """Write DIR/compare.json, or refuse when it records other settings (results would mix).
+
+    With `extend`, a larger step budget is the one difference allowed: compare.json
+    then records the new budget (and the old one under "extended"), and every run
+    that has not solved continues from its checkpoint, as an interrupted run resumes.
+    """
     path = out / "compare.json"
     if path.exists():
         try:
@@ -539,17 +546,23 @@ def check_compare_dir(out: Path, pinned: dict) -> None:
             raise DexsacError(f"corrupt {path}: {exc}") from None
         before, now = _flat_settings(saved), _flat_settings(pinned)
         names = list(now) + [name for name in before if name not in now]
-        diffs = [f"{n} {before.get(n)!r} -> {now.get(n)!r}" for n in names if before.get(n) != now.get(n)]
-        if diffs:
+        diffs = [n for n in names if before.get(n) != now.get(n)]
+        growing = diffs == ["steps"] and now["steps"] > before["steps"]
+        if diffs and not (extend and growing):
+            changes = "; ".join(f"{n} {before.get(n)!r} -> {now.get(n)!r}" for n in diffs)
+            hint = " (add --extend to continue its runs to the larger budget)" if growing else ""
             raise DexsacError(
-                f"{out} holds a compare with other settings ({'; '.join(diffs)}); "
+                f"{out} holds a compare with other settings ({changes}){hint}; "
                 "rerun with the settings in its compare.json to resume it, or choose another --out"
             )
+        if diffs:
+            history = saved.get("extended", []) + [
+                {"from_steps": before["steps"], "to_steps": now["steps"], "at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+            ]
+            _write_text(path, json.dumps({**saved, **pinned, "extended": history}, indent=2) + "\n")
         return
     out.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps({**pinned, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}, indent=2) + "\n")
-    os.replace(tmp, path)
+    _write_text(path, json.dumps({**pinned, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}, indent=2) + "\n")
 
 
 def probe_env(cfg: CompareConfig) -> dict:
@@ -674,7 +687,7 @@ def run_compare(cfg: CompareConfig, algo_configs: dict[str, Any] | None = None) 
     workers = local_workers(cfg, len(specs)) if cfg.backend == "local" else None
     env_info = probe_env(cfg)
     pinned = experiment_settings(cfg, algo_configs)
-    check_compare_dir(out, pinned)
+    check_compare_dir(out, pinned, extend=cfg.extend)
     metric, threshold = criterion(cfg.threshold, cfg.return_threshold)
 
     done = 0

@@ -1,7 +1,7 @@
 """Replay buffer that stores every observation once.
 
-Layout: slot `i` holds one observation (its newest image frame, uint8, channels
-first, and/or its float32 vector) and, when the transition that starts there is
+Layout: slot `i` holds one observation (its newest image frame, uint8, H x W x C
+as the env renders it, and/or its float32 vector) and, when the transition that starts there is
 complete, the action, reward and `terminated` flag taken from it; its next
 observation is slot `i + 1`. An episode of T steps therefore fills T + 1 slots
 (its final observation has no transition of its own), and nothing is stored twice:
@@ -33,7 +33,11 @@ class BufferTooLargeError(ValueError):
 
 
 class Batch(NamedTuple):
-    """A sampled minibatch. Pixel obs are dicts of uint8 (B, 3k, H, W) "pixels" and float32 "proprio"."""
+    """A sampled minibatch. Pixel obs are dicts of uint8 (B, 3k, H, W) "pixels" and float32 "proprio".
+
+    The pixels are a channels-last view (torch.channels_last strides) of the stored
+    H x W x C frames: the encoder's convs take that layout without any transposing copy.
+    """
 
     obs: torch.Tensor | dict[str, torch.Tensor]
     action: torch.Tensor  # (B, A) float32
@@ -55,7 +59,7 @@ def available_memory_bytes() -> int:
 
 
 class _Layout(NamedTuple):
-    frame_shape: tuple[int, ...] | None  # (C, H, W) of one stored frame, or None without pixels
+    frame_shape: tuple[int, ...] | None  # (H, W, C) of one stored frame, or None without pixels
     vector_key: str | None  # "proprio", "state" (Box obs) or None
     vector_shape: tuple[int, ...]
     action_dim: int
@@ -78,7 +82,7 @@ def _layout(observation_space: spaces.Space, action_space: spaces.Space, frame_s
     h, w, c = pixels.shape
     if frame_stack < 1 or c % frame_stack:
         raise ValueError(f"pixels have {c} channels, which frame_stack={frame_stack} does not divide")
-    frame_shape = (c // frame_stack, h, w)
+    frame_shape = (h, w, c // frame_stack)
     if "proprio" in keys:
         return _Layout(frame_shape, "proprio", tuple(observation_space["proprio"].shape), action_dim)
     return _Layout(frame_shape, None, (), action_dim)
@@ -148,7 +152,7 @@ class ReplayBuffer:
             self.num_transitions -= 1
         if self.frames is not None:
             pixels = obs["pixels"]
-            self.frames[slot] = pixels[..., -self._layout.frame_shape[0] :].transpose(2, 0, 1)
+            self.frames[slot] = pixels[..., -self._layout.frame_shape[-1] :]
         if self._layout.vector_key == "state":
             self.vectors[slot] = obs
         elif self._layout.vector_key == "proprio":
@@ -164,7 +168,7 @@ class ReplayBuffer:
             return False
         slot = (self.pos - 1) % self.capacity
         if self.frames is not None:
-            newest = obs["pixels"][..., -self._layout.frame_shape[0] :].transpose(2, 0, 1)
+            newest = obs["pixels"][..., -self._layout.frame_shape[-1] :]
             if not np.array_equal(self.frames[slot], newest):
                 return False
         if self._layout.vector_key == "state":
@@ -212,18 +216,21 @@ class ReplayBuffer:
         raise ValueError("replay buffer holds too few sampleable transitions")
 
     def _stacked_frames(self, idx: np.ndarray) -> np.ndarray:
-        """(B, 3k, H, W): frames idx-k+1 .. idx, oldest first, clipped at each episode's first frame."""
+        """(B, H, W, 3k): frames idx-k+1 .. idx, oldest first, clipped at each episode's first frame."""
         k = self.frame_stack
+        if k == 1:
+            return self.frames[idx]
         back = np.arange(k - 1, -1, -1)  # oldest first, as the env concatenates them
         back = np.minimum(back[None, :], self.step_in_episode[idx][:, None])
-        frames = self.frames[(idx[:, None] - back) % self.capacity]  # (B, k, C, H, W)
-        return frames.reshape(len(idx), -1, *frames.shape[3:])
+        frames = self.frames[(idx[:, None] - back) % self.capacity]  # (B, k, H, W, C)
+        return np.ascontiguousarray(frames.transpose(0, 2, 3, 1, 4)).reshape(*frames.shape[:1], *frames.shape[2:4], -1)
 
     def _obs(self, idx: np.ndarray):
         vector = torch.from_numpy(self.vectors[idx]) if self.vectors is not None else None
         if self.frames is None:
             return vector
-        obs = {"pixels": torch.from_numpy(self._stacked_frames(idx))}
+        # (B, H, W, 3k) memory seen as (B, 3k, H, W): channels-last strides, no copy.
+        obs = {"pixels": torch.from_numpy(self._stacked_frames(idx)).permute(0, 3, 1, 2)}
         if vector is not None:
             obs["proprio"] = vector
         return obs
@@ -270,6 +277,10 @@ class ReplayBuffer:
         if int(state["frame_stack"]) != self.frame_stack:
             raise ValueError(f"checkpoint has frame_stack={int(state['frame_stack'])}, buffer has {self.frame_stack}")
         saved = len(state["has_next"])
+        if "frames" in state and self.frames is not None:
+            h, w, c = self.frames.shape[1:]
+            if state["frames"].shape[1:] == (c, h, w) != (h, w, c):  # checkpoints of Dec 2026 stored C x H x W
+                state["frames"] = state["frames"].transpose(0, 2, 3, 1)
         for key, array in (("frames", self.frames), ("vectors", self.vectors)):
             if (array is None) != (key not in state):
                 raise ValueError(f"checkpoint and buffer disagree on whether observations have {key}")

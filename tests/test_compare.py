@@ -246,6 +246,30 @@ def test_other_settings_in_the_same_directory_are_refused_in_one_line(tmp_path, 
         check_compare_dir(out, experiment_settings(cfg, {"sac": SACConfig(**{**TINY_SAC, "learning_starts": 10})}))
 
 
+def test_extend_continues_unsolved_runs_to_a_larger_budget(tmp_path):
+    algos = {"sac": TINY_ALGOS["sac"]}
+    never = dict(return_threshold=-1e-9)  # Pendulum returns are negative: no run ever solves
+    run_compare(tiny_config(tmp_path / "cmp", algos=("sac",), **never), algos)
+    sac_dir = tmp_path / "cmp" / "runs" / "sac-seed0"
+    assert read_steps(sac_dir) == [200, 400]
+    longer = tiny_config(tmp_path / "cmp", algos=("sac",), steps=600, **never)
+    with pytest.raises(DexsacError, match=r"steps 400 -> 600\) \(add --extend"):
+        run_compare(longer, algos)
+    with pytest.raises(DexsacError, match="other settings"):  # extend allows a larger budget only
+        run_compare(dataclasses.replace(longer, eval_every=100, extend=True), algos)
+    with pytest.raises(DexsacError, match="steps 400 -> 300"):
+        run_compare(tiny_config(tmp_path / "cmp", algos=("sac",), steps=300, extend=True, **never), algos)
+
+    run_compare(dataclasses.replace(longer, extend=True), algos)
+    results = json.loads((tmp_path / "cmp" / "results.json").read_text())
+    assert results["execution"]["runs"] == {"sac-seed0": "resumed"}
+    assert read_steps(sac_dir) == [200, 400, 600]  # continued, not retrained
+    pinned = json.loads((tmp_path / "cmp" / "compare.json").read_text())
+    assert pinned["settings"]["steps"] == 600 and [e["from_steps"] for e in pinned["extended"]] == [400]
+    run_compare(longer, algos)  # the new budget is now the compare's own: no --extend needed
+    assert json.loads((tmp_path / "cmp" / "results.json").read_text())["execution"]["runs"] == {"sac-seed0": "reused"}
+
+
 def test_a_second_compare_in_the_same_directory_is_refused_while_one_runs(tmp_path):
     fcntl = pytest.importorskip("fcntl")
     cfg = tiny_config(tmp_path / "cmp", algos=("sac",))

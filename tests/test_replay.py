@@ -80,13 +80,15 @@ def test_next_obs_is_the_following_step_of_the_same_episode():
     assert torch.equal(batch.obs["proprio"][:, 1] + 1, batch.next_obs["proprio"][:, 1])
     assert len(buffer) == 5 + 1 + 7 + 3 + 4
     assert batch.obs["pixels"].dtype == torch.uint8 and batch.obs["pixels"].shape == (4096, 3, SIDE, SIDE)
+    # A view of the stored H x W x C frames: what the channels-last convs read, without a transposing copy.
+    assert batch.obs["pixels"].is_contiguous(memory_format=torch.channels_last)
     assert batch.obs["proprio"].dtype == torch.float32
 
 
 def test_frames_are_stored_once():
     buffer = ReplayBuffer(pixel_space(3), ACTION_SPACE, capacity=100, frame_stack=3)
     fill(buffer, [10, 10])
-    assert buffer.frames.shape == (100, 3, SIDE, SIDE)  # one RGB frame per slot, not 9 channels, no next array
+    assert buffer.frames.shape == (100, SIDE, SIDE, 3)  # one RGB frame per slot, not 9 channels, no next array
     assert buffer.size == 22  # T + 1 observations per episode
 
 
@@ -211,3 +213,14 @@ def test_rejects_spaces_it_cannot_store():
         ReplayBuffer(spaces.Dict({"image": spaces.Box(0, 255, (4, 4, 3), np.uint8)}), ACTION_SPACE, 10)
     with pytest.raises(ValueError, match="frame_stack"):
         ReplayBuffer(pixel_space(1), ACTION_SPACE, 10, frame_stack=2)
+
+
+def test_checkpoint_with_channels_first_frames_still_loads():
+    """Checkpoints written before frames were stored H x W x C (C x H x W slots) restore the same transitions."""
+    space = pixel_space(2)
+    buffer = ReplayBuffer(space, ACTION_SPACE, capacity=60, frame_stack=2)
+    fill(buffer, [7, 9, 5])
+    old = {**buffer.state_dict(), "frames": np.ascontiguousarray(buffer.frames[: buffer.size].transpose(0, 3, 1, 2))}
+    restored = ReplayBuffer(space, ACTION_SPACE, capacity=60, frame_stack=2)
+    restored.load_state_dict(old)
+    assert np.array_equal(restored.frames[: restored.size], buffer.frames[: buffer.size])

@@ -104,6 +104,10 @@ def test_random_shift_keeps_shape_and_shifts_by_at_most_pad():
         crops = [img[:, dy : dy + 10, dx : dx + 10] for dy in range(2 * pad + 1) for dx in range(2 * pad + 1)]
         assert any(torch.equal(c, shifted) for c in crops)
     assert not all(torch.equal(a, b) for a, b in zip(random_shift(images, pad), images))
+    # Channels-last memory (as the replay buffer hands out) gives the same images for the same draws.
+    nhwc = images.contiguous(memory_format=torch.channels_last)
+    same = [random_shift(x, pad, torch.Generator().manual_seed(3)) for x in (images, nhwc)]
+    assert torch.equal(*same)
 
 
 @pytest.mark.parametrize("side", [8, 9])

@@ -1,8 +1,8 @@
 """Networks for SAC: observation encoders, the tanh-Gaussian actor, fused twin critics.
 
-Pixel observations reach the networks as uint8 tensors, channels first
-(B, 3k, H, W), exactly as the replay buffer returns them; `act` in the agent
-transposes the env's H x W x 3k frames once. State observations are float32.
+Pixel observations reach the networks as uint8 tensors of shape (B, 3k, H, W)
+laid out channels-last (torch.channels_last), exactly as the replay buffer returns
+them: a view of the env's H x W x 3k frames. State observations are float32.
 """
 
 from __future__ import annotations
@@ -44,6 +44,8 @@ def random_shift(pixels: torch.Tensor, pad: int = 4, generator: torch.Generator 
     Works on any dtype (uint8 included) and draws one integer shift per image, so
     every output pixel is an input pixel moved by at most `pad` in each axis. The
     padding is never materialised: clamped gather indices replicate the edges.
+    Takes and returns (B, C, H, W); the gather runs on the channels-last memory
+    the replay buffer hands out, so no layout conversion is made on that path.
     """
     if pad <= 0:
         return pixels
@@ -51,8 +53,9 @@ def random_shift(pixels: torch.Tensor, pad: int = 4, generator: torch.Generator 
     shift = torch.randint(0, 2 * pad + 1, (b, 2), device=pixels.device, generator=generator) - pad
     rows = (torch.arange(h, device=pixels.device) + shift[:, :1]).clamp_(0, h - 1)  # (B, H)
     cols = (torch.arange(w, device=pixels.device) + shift[:, 1:]).clamp_(0, w - 1)  # (B, W)
-    flat_index = (rows[:, :, None] * w + cols[:, None, :]).view(b, 1, h * w).expand(b, c, h * w)
-    return pixels.reshape(b, c, h * w).gather(2, flat_index).view(b, c, h, w)
+    flat_index = (rows[:, :, None] * w + cols[:, None, :]).view(b, h * w, 1).expand(b, h * w, c)
+    nhwc = pixels.permute(0, 2, 3, 1).reshape(b, h * w, c)  # a view for channels-last input
+    return nhwc.gather(1, flat_index).view(b, h, w, c).permute(0, 3, 1, 2)
 
 
 class MaxPool2x2(nn.Module):
@@ -194,7 +197,7 @@ class ObservationEncoder(nn.Module):
     def forward(self, obs: torch.Tensor | dict[str, torch.Tensor]) -> torch.Tensor:
         if not self.pixels:
             return obs.float().flatten(1)
-        # NHWC while still uint8: a quarter of the bytes to move; .float() keeps the layout.
+        # NHWC (a no-op for the replay buffer's and `act`'s tensors); .float() keeps the layout.
         pixels = preprocess_pixels(obs["pixels"].contiguous(memory_format=torch.channels_last))
         features = self.project(self.conv(pixels))
         if self.proprio_dim:

@@ -139,7 +139,8 @@ class SAC:
         """One env observation -> a batch of one, laid out as the replay buffer returns it."""
         if not self.pixels:
             return torch.as_tensor(np.asarray(obs, np.float32), device=self.device).unsqueeze(0)
-        batch = {"pixels": torch.as_tensor(np.ascontiguousarray(obs["pixels"].transpose(2, 0, 1))).unsqueeze(0)}
+        # H x W x 3k -> (1, 3k, H, W) with channels-last strides: a view, as the replay buffer's batches are.
+        batch = {"pixels": torch.as_tensor(np.ascontiguousarray(obs["pixels"])).permute(2, 0, 1).unsqueeze(0)}
         if "proprio" in obs:
             batch["proprio"] = torch.as_tensor(np.asarray(obs["proprio"], np.float32)).unsqueeze(0)
         return _to_device(batch, self.device)
