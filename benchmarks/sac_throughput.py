@@ -4,7 +4,7 @@ Each case builds its replay buffer, fills it with random transitions, warms up,
 then times a fixed number of `SAC.update(buffer.sample(...))` calls: sampling is
 part of the figure because it is part of every training step.
 
-    .venv/bin/python benchmarks/sac_throughput.py [--threads N] [--updates N] [--device cpu|cuda]
+    .venv/bin/python benchmarks/sac_throughput.py [--threads N] [--updates N] [--device cpu|cuda] [--precisions fp32 bf16]
 
 Then the whole training loop (env step, replay, one update per step) of dexsac's SAC
 and of Stable-Baselines3's SAC (same 256x256 networks, batch 256) on the valve env,
@@ -59,11 +59,13 @@ def filled_buffer(space: spaces.Space, frame_stack: int, size: int, rng: np.rand
 
 
 def updates_per_second(
-    space: spaces.Space, frame_stack: int, encoder: str, updates: int, warmup: int, device: str, batch_size: int
+    space: spaces.Space, frame_stack: int, encoder: str, updates: int, warmup: int, device: str, batch_size: int,
+    precision: str = "fp32",
 ) -> float:
     rng = np.random.default_rng(0)
     buffer = filled_buffer(space, frame_stack, 2_000, rng)
-    agent = SAC(space, ACTIONS, SACConfig(encoder=encoder, batch_size=batch_size), device=device)
+    config = SACConfig(encoder=encoder, batch_size=batch_size, precision=precision)
+    agent = SAC(space, ACTIONS, config, device=device)
     for _ in range(warmup):
         agent.update(buffer.sample(batch_size, rng))
     if device.startswith("cuda"):
@@ -76,7 +78,7 @@ def updates_per_second(
     return updates / (time.perf_counter() - start)
 
 
-def training_steps_per_second(env_id: str, learning_starts: int, steps: int) -> float:
+def training_steps_per_second(env_id: str, learning_starts: int, steps: int, precision: str = "fp32") -> float:
     """dexsac's whole training loop (env step + replay + one update per step), learning phase only."""
     import csv
     import tempfile
@@ -88,7 +90,7 @@ def training_steps_per_second(env_id: str, learning_starts: int, steps: int) -> 
             env=env_id, steps=learning_starts + steps, eval_every=learning_starts, eval_episodes=1,
             out=f"{out}/run", progress=False, tensorboard=False, torch_threads=torch.get_num_threads(),
         )
-        train(cfg, SACConfig(learning_starts=learning_starts))
+        train(cfg, SACConfig(learning_starts=learning_starts, precision=precision))
         with open(f"{out}/run/metrics.csv") as f:
             rows = list(csv.DictReader(f))
     # Each row's steps_per_s covers the steps since the previous row; skip the random-action phase.
@@ -118,20 +120,26 @@ def sb3_training_steps_per_second(env_id: str, learning_starts: int, steps: int)
     return steps / (time.perf_counter() - start)
 
 
-def compare_with_sb3(env_id: str, learning_starts: int, steps: int, rounds: int) -> None:
-    """Training steps/s of ours and SB3's on `env_id`, interleaved rounds, medians and their ratio."""
-    ours, theirs = [], []
+def compare_with_sb3(env_id: str, learning_starts: int, steps: int, rounds: int, precisions: list[str]) -> None:
+    """Training steps/s of ours (per precision) and SB3's on `env_id`, interleaved rounds, medians, ratios."""
+    ours: dict[str, list[float]] = {p: [] for p in precisions}
+    theirs: list[float] = []
     for _ in range(rounds):
-        ours.append(training_steps_per_second(env_id, learning_starts, steps))
+        for precision in precisions:
+            ours[precision].append(training_steps_per_second(env_id, learning_starts, steps, precision))
         sb3 = sb3_training_steps_per_second(env_id, learning_starts, steps)
         if sb3 is None:
             print("SB3 not installed (make bench installs it): no comparison")
             break
         theirs.append(sb3)
-    print(f"{'dexsac SAC training, ' + env_id:40s} {np.median(ours):8.1f} env steps/s (median of {len(ours)})")
+    for precision, rates in ours.items():
+        name = f"dexsac SAC {precision} training, {env_id}"
+        print(f"{name:46s} {np.median(rates):8.1f} env steps/s (median of {len(rates)})")
     if theirs:
-        print(f"{'SB3 SAC training, ' + env_id:40s} {np.median(theirs):8.1f} env steps/s (median of {len(theirs)})")
-        print(f"ratio dexsac / SB3: {np.median(ours) / np.median(theirs):.2f}")
+        name = f"SB3 SAC training, {env_id}"
+        print(f"{name:46s} {np.median(theirs):8.1f} env steps/s (median of {len(theirs)})")
+        for precision, rates in ours.items():
+            print(f"ratio dexsac {precision} / SB3: {np.median(rates) / np.median(theirs):.2f}")
 
 
 def main() -> None:
@@ -145,6 +153,7 @@ def main() -> None:
     parser.add_argument("--env", default="dexsac/ValveTurnFixed-v0", help="env of the training-loop comparison")
     parser.add_argument("--train-steps", type=int, default=2000, help="timed learning steps per training run")
     parser.add_argument("--rounds", type=int, default=2, help="interleaved rounds of ours vs SB3")
+    parser.add_argument("--precisions", nargs="+", default=["fp32", "bf16"], help="SACConfig.precision values")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     print(
@@ -155,12 +164,13 @@ def main() -> None:
         space, frame_stack, encoder = CASES[name]
         slow = encoder == "drq" and args.device == "cpu"
         n = max(args.updates // 10, 5) if slow else args.updates
-        rate = updates_per_second(
-            space, frame_stack, encoder, n, max(args.warmup // 10, 2) if slow else args.warmup, args.device,
-            args.batch_size,
-        )
-        print(f"{name:40s} {rate:8.1f} updates/s  ({n} timed updates)")
-    compare_with_sb3(args.env, 1000, args.train_steps, args.rounds)
+        for precision in args.precisions:
+            rate = updates_per_second(
+                space, frame_stack, encoder, n, max(args.warmup // 10, 2) if slow else args.warmup, args.device,
+                args.batch_size, precision,
+            )
+            print(f"{name + ', ' + precision:46s} {rate:8.1f} updates/s  ({n} timed updates)")
+    compare_with_sb3(args.env, 1000, args.train_steps, args.rounds, args.precisions)
 
 
 if __name__ == "__main__":

@@ -531,6 +531,19 @@ def _flat_settings(pinned: dict) -> dict:
     return flat
 
 
+def _with_defaults(saved: dict) -> dict:
+    """compare.json of an older dexsac lacks settings added since: they take their defaults, as its runs did."""
+    from dexsac.train import ALGORITHMS
+
+    defaults = _jsonable({k: v for k, v in asdict(CompareConfig(env="")).items() if k not in EXECUTION_SETTINGS})
+    settings = {k: v for k, v in defaults.items() if k not in ("env", "out")} | saved.get("settings", {})
+    algo_configs = {
+        algo: (_jsonable(asdict(ALGORITHMS[algo].config_cls())) if algo in ALGORITHMS else {}) | config
+        for algo, config in saved.get("algo_configs", {}).items()
+    }
+    return {**saved, "settings": settings, "algo_configs": algo_configs}
+
+
 def check_compare_dir(out: Path, pinned: dict, extend: bool = False) -> None:
     """Write DIR/compare.json, or refuse when it records other settings (results would mix).
 
@@ -544,7 +557,7 @@ def check_compare_dir(out: Path, pinned: dict, extend: bool = False) -> None:
             saved = json.loads(path.read_text())
         except json.JSONDecodeError as exc:
             raise DexsacError(f"corrupt {path}: {exc}") from None
-        before, now = _flat_settings(saved), _flat_settings(pinned)
+        before, now = _flat_settings(_with_defaults(saved)), _flat_settings(pinned)
         names = list(now) + [name for name in before if name not in now]
         diffs = [n for n in names if before.get(n) != now.get(n)]
         growing = diffs == ["steps"] and now["steps"] > before["steps"]

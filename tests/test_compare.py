@@ -270,6 +270,18 @@ def test_extend_continues_unsolved_runs_to_a_larger_budget(tmp_path):
     assert json.loads((tmp_path / "cmp" / "results.json").read_text())["execution"]["runs"] == {"sac-seed0": "reused"}
 
 
+def test_a_compare_json_without_newer_settings_is_read_with_their_defaults(tmp_path):
+    out = tmp_path / "cmp"
+    cfg = tiny_config(out, algos=("sac",))
+    pinned = experiment_settings(cfg, {"sac": SACConfig(**TINY_SAC)})
+    del pinned["algo_configs"]["sac"]["precision"], pinned["settings"]["stop_when_solved"]  # as an older dexsac wrote
+    out.mkdir()
+    (out / "compare.json").write_text(json.dumps(pinned))
+    check_compare_dir(out, experiment_settings(cfg, {"sac": SACConfig(**TINY_SAC)}))  # the defaults: same compare
+    with pytest.raises(DexsacError, match="sac.precision 'fp32' -> 'bf16'"):
+        check_compare_dir(out, experiment_settings(cfg, {"sac": SACConfig(**TINY_SAC, precision="bf16")}))
+
+
 def test_a_second_compare_in_the_same_directory_is_refused_while_one_runs(tmp_path):
     fcntl = pytest.importorskip("fcntl")
     cfg = tiny_config(tmp_path / "cmp", algos=("sac",))

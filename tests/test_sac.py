@@ -94,6 +94,30 @@ def test_twin_q_equals_two_separate_mlps():
     assert not torch.allclose(out[0], out[1])  # independently initialised
 
 
+def test_bf16_hidden_layers_keep_float32_outputs_close_to_fp32():
+    torch.manual_seed(0)
+    x, a = torch.randn(64, 20), torch.rand(64, 3) * 2 - 1
+    q32 = TwinQ(23, (64, 64))
+    q16 = copy.deepcopy(q32)
+    q16.bf16 = True
+    actor32 = Actor(20, 3, (64, 64))
+    actor16 = copy.deepcopy(actor32)
+    actor16.bf16 = True
+    out32, out16 = q32(x, a), q16(x, a)
+    assert out16.dtype == torch.float32 and not torch.equal(out16, out32)  # bf16 did run
+    torch.testing.assert_close(out16, out32, rtol=0.05, atol=0.02)  # bf16 keeps ~3 significant digits
+    for got, want in zip(actor16(x), actor32(x)):
+        assert got.dtype == torch.float32
+        torch.testing.assert_close(got, want, rtol=0.05, atol=0.02)
+    out16.sum().backward()
+    assert all(p.grad is not None and p.grad.dtype == torch.float32 for p in q16.parameters())
+
+
+def test_unknown_precision_is_refused():
+    with pytest.raises(ValueError, match="precision must be fp32 or bf16"):
+        SAC(spaces.Box(-1, 1, (4,), np.float32), ACTIONS, SACConfig(**SMALL, precision="fp16"))
+
+
 def test_random_shift_keeps_shape_and_shifts_by_at_most_pad():
     pad = 2
     images = torch.randint(0, 256, (6, 3, 10, 10), dtype=torch.uint8)
@@ -196,9 +220,10 @@ def test_actor_step_leaves_critic_weights_without_gradients():
     [spaces.Box(-1, 1, (4,), np.float32), pixel_space(False), pixel_space(True), pixel_space(True, 84, 9)],
     ids=["box", "pixels", "pixels+proprio", "drq-84x84x9"],
 )
-def test_update_runs_and_losses_are_finite(space):
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_update_runs_and_losses_are_finite(space, precision):
     encoder = "drq" if isinstance(space, spaces.Dict) and space["pixels"].shape[0] == 84 else "compact"
-    agent = SAC(space, ACTIONS, SACConfig(**SMALL, encoder=encoder))
+    agent = SAC(space, ACTIONS, SACConfig(**SMALL, encoder=encoder, precision=precision))
     target_before = params(agent.target_critic)
     for _ in range(2):
         metrics = agent.update(random_batch(space, 4 if encoder == "drq" else 16))
@@ -253,14 +278,16 @@ def evaluate(agent: SAC, env, episodes: int, seed: int) -> float:
     return evaluate_policy(agent, env, episodes, seed)["mean_return"]
 
 
-def train_pendulum(seed: int, steps: int = 15_000, threshold: float = -250.0) -> tuple[float, int]:
+def train_pendulum(
+    seed: int, steps: int = 15_000, threshold: float = -250.0, precision: str = "fp32"
+) -> tuple[float, int]:
     """State SAC on Pendulum-v1; returns (best eval return, step it was reached), stopping at the threshold."""
     from dexsac.envs import make_env
 
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     env, eval_env = make_env("Pendulum-v1", "state"), make_env("Pendulum-v1", "state")
-    config = SACConfig(learning_starts=1_000)
+    config = SACConfig(learning_starts=1_000, precision=precision)
     agent = SAC(env.observation_space, env.action_space, config)
     buffer = ReplayBuffer(env.observation_space, env.action_space, steps)
     env.action_space.seed(seed)
@@ -284,8 +311,9 @@ def train_pendulum(seed: int, steps: int = 15_000, threshold: float = -250.0) ->
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_pendulum_learns(seed):
-    best, step = train_pendulum(seed)
-    print(f"seed {seed}: eval return {best:.1f} at step {step}")
-    assert best >= -250.0, f"seed {seed}: best deterministic eval return {best:.1f} < -250 within 15k steps"
+def test_pendulum_learns(seed, precision):
+    best, step = train_pendulum(seed, precision=precision)
+    print(f"{precision} seed {seed}: eval return {best:.1f} at step {step}")
+    assert best >= -250.0, f"{precision} seed {seed}: best deterministic eval return {best:.1f} < -250 within 15k steps"

@@ -30,6 +30,15 @@ def mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def hidden_autocast(device: torch.device, bf16: bool):
+    """bfloat16 autocast over hidden layers (where it is on), so that outputs and losses stay float32.
+
+    Matmuls then run at the bf16 rate (2x fp32 on CPUs with AVX512-BF16 or AMX, and on GPUs)
+    with float32 weights, gradients and optimiser state; the output layer is always float32.
+    """
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16)
+
+
 # ----------------------------------------------------------------------------- pixels
 
 
@@ -53,9 +62,12 @@ def random_shift(pixels: torch.Tensor, pad: int = 4, generator: torch.Generator 
     shift = torch.randint(0, 2 * pad + 1, (b, 2), device=pixels.device, generator=generator) - pad
     rows = (torch.arange(h, device=pixels.device) + shift[:, :1]).clamp_(0, h - 1)  # (B, H)
     cols = (torch.arange(w, device=pixels.device) + shift[:, 1:]).clamp_(0, w - 1)  # (B, W)
-    flat_index = (rows[:, :, None] * w + cols[:, None, :]).view(b, h * w, 1).expand(b, h * w, c)
-    nhwc = pixels.permute(0, 2, 3, 1).reshape(b, h * w, c)  # a view for channels-last input
-    return nhwc.gather(1, flat_index).view(b, h, w, c).permute(0, 3, 1, 2)
+    # One index per output pixel into the (B*H*W, C) rows of the channels-last memory: index_select
+    # copies whole C-vectors (faster than gather's per-element indices).
+    image = torch.arange(b, device=pixels.device)[:, None, None] * (h * w)
+    flat_index = (image + rows[:, :, None] * w + cols[:, None, :]).view(-1)
+    nhwc = pixels.permute(0, 2, 3, 1).reshape(b * h * w, c)  # a view for channels-last input
+    return nhwc.index_select(0, flat_index).view(b, h, w, c).permute(0, 3, 1, 2)
 
 
 class MaxPool2x2(nn.Module):
@@ -157,7 +169,8 @@ class ObservationEncoder(nn.Module):
 
     - Box: the float vector, flattened (no parameters).
     - Dict {"pixels", optional "proprio"}: conv net (`filters` None: the preset's) on obs/255 - 0.5, then (if
-      `feature_dim`) Linear -> LayerNorm -> tanh as in SAC-AE, then proprio appended.
+      `feature_dim`) Linear -> LayerNorm -> tanh as in SAC-AE, then proprio appended. `bf16`: convs and
+      projection under bfloat16 autocast (see `hidden_autocast`); the features are float32.
     """
 
     def __init__(
@@ -166,8 +179,10 @@ class ObservationEncoder(nn.Module):
         encoder: str = "compact",
         feature_dim: int = 50,
         filters: int | None = None,
+        bf16: bool = False,
     ):
         super().__init__()
+        self.bf16 = bf16
         self.pixels = isinstance(observation_space, spaces.Dict)
         if not self.pixels:
             if not isinstance(observation_space, spaces.Box):
@@ -199,7 +214,8 @@ class ObservationEncoder(nn.Module):
             return obs.float().flatten(1)
         # NHWC (a no-op for the replay buffer's and `act`'s tensors); .float() keeps the layout.
         pixels = preprocess_pixels(obs["pixels"].contiguous(memory_format=torch.channels_last))
-        features = self.project(self.conv(pixels))
+        with hidden_autocast(pixels.device, self.bf16):  # convs and projection; LayerNorm runs in float32
+            features = self.project(self.conv(pixels)).float()
         if self.proprio_dim:
             features = torch.cat([features, obs["proprio"].float().flatten(1)], dim=1)
         return features
@@ -219,14 +235,20 @@ def tanh_gaussian_log_prob(pre_tanh: torch.Tensor, mean: torch.Tensor, log_std: 
 
 
 class Actor(nn.Module):
-    """Tanh-squashed diagonal Gaussian policy; log-std soft-clamped into [LOG_STD_MIN, LOG_STD_MAX]."""
+    """Tanh-squashed diagonal Gaussian policy; log-std soft-clamped into [LOG_STD_MIN, LOG_STD_MAX].
 
-    def __init__(self, in_dim: int, action_dim: int, hidden: Sequence[int] = (256, 256)):
+    `bf16`: hidden layers under bfloat16 autocast (see `hidden_autocast`); the output layer is float32.
+    """
+
+    def __init__(self, in_dim: int, action_dim: int, hidden: Sequence[int] = (256, 256), bf16: bool = False):
         super().__init__()
         self.net = mlp(in_dim, hidden, 2 * action_dim)
+        self.bf16 = bf16
 
     def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mean, raw_log_std = self.net(features).chunk(2, dim=-1)
+        with hidden_autocast(features.device, self.bf16):
+            h = self.net[:-1](features)
+        mean, raw_log_std = self.net[-1](h.float()).chunk(2, dim=-1)
         # tanh keeps gradients alive at the bounds, where a hard clamp would zero them.
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(raw_log_std) + 1.0)
         return mean, log_std
@@ -250,14 +272,16 @@ class TwinQ(nn.Module):
     The first layer's input is shared, so its weights are concatenated into one
     (in, num_q * width) matrix; deeper layers are batched with torch.baddbmm over
     stacked (num_q, in, out) weights. Each network is initialised like nn.Linear.
-    Returns Q-values of shape (num_q, B).
+    Returns Q-values of shape (num_q, B). `bf16`: hidden layers under bfloat16 autocast
+    (see `hidden_autocast`); the output layer, so the Q-values, is float32.
     """
 
-    def __init__(self, in_dim: int, hidden: Sequence[int] = (256, 256), num_q: int = 2):
+    def __init__(self, in_dim: int, hidden: Sequence[int] = (256, 256), num_q: int = 2, bf16: bool = False):
         super().__init__()
         if not hidden:
             raise ValueError("TwinQ needs at least one hidden layer")
         self.num_q = num_q
+        self.bf16 = bf16
         self.width0 = hidden[0]
         self.w0 = nn.Parameter(torch.empty(in_dim, num_q * hidden[0]))
         self.b0 = nn.Parameter(torch.empty(num_q * hidden[0]))
@@ -282,11 +306,10 @@ class TwinQ(nn.Module):
     def forward(self, features: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         x = torch.cat([features, action], dim=-1)
         batch = x.shape[0]
-        h = torch.addmm(self.b0, x, self.w0).relu_()  # (B, num_q * width)
-        h = h.view(batch, self.num_q, self.width0).transpose(0, 1)  # (num_q, B, width)
-        last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            h = torch.baddbmm(b, h, w)
-            if i < last:
-                h = h.relu_()
-        return h.squeeze(-1)
+        *hidden, (w_out, b_out) = zip(self.weights, self.biases)
+        with hidden_autocast(x.device, self.bf16):
+            h = torch.addmm(self.b0, x, self.w0).relu_()  # (B, num_q * width)
+            h = h.view(batch, self.num_q, self.width0).transpose(0, 1)  # (num_q, B, width)
+            for w, b in hidden:
+                h = torch.baddbmm(b, h, w).relu_()
+        return torch.baddbmm(b_out, h.float(), w_out).squeeze(-1)

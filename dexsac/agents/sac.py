@@ -70,6 +70,8 @@ class SACConfig:
     """Random-shift augmentation of obs and next_obs pixels in updates (DrQ)."""
     augment_pad: int = 4
     """Maximum shift, in pixels, of the augmentation."""
+    precision: Literal["fp32", "bf16"] = "fp32"
+    """"bf16": encoder convs and hidden layers under bfloat16 autocast (faster on AVX512-BF16/AMX CPUs, GPUs); outputs, losses, weights float32."""
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -111,12 +113,15 @@ class SAC:
         self.action_shape = action_space.shape
         self.target_entropy = -float(self.action_dim) if cfg.target_entropy is None else float(cfg.target_entropy)
 
-        self.encoder = ObservationEncoder(observation_space, cfg.encoder, cfg.feature_dim, cfg.encoder_filters)
+        if cfg.precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision must be fp32 or bf16, got {cfg.precision!r}")
+        bf16 = cfg.precision == "bf16"
+        self.encoder = ObservationEncoder(observation_space, cfg.encoder, cfg.feature_dim, cfg.encoder_filters, bf16)
         self.encoder.to(self.device)
         self.pixels = self.encoder.pixels
         feat = self.encoder.out_dim
-        self.actor = Actor(feat, self.action_dim, cfg.hidden_sizes).to(self.device)
-        self.critic = TwinQ(feat + self.action_dim, cfg.hidden_sizes).to(self.device)
+        self.actor = Actor(feat, self.action_dim, cfg.hidden_sizes, bf16=bf16).to(self.device)
+        self.critic = TwinQ(feat + self.action_dim, cfg.hidden_sizes, bf16=bf16).to(self.device)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
         self.target_encoder = copy.deepcopy(self.encoder).requires_grad_(False)
         self.log_alpha = torch.tensor(math.log(cfg.init_alpha), device=self.device, requires_grad=True)
