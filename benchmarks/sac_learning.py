@@ -7,6 +7,7 @@ so runs resume after an interruption and every run is an ordinary run directory.
 
     .venv/bin/python benchmarks/sac_learning.py --obs state --seeds 3 --steps 150000
     .venv/bin/python benchmarks/sac_learning.py --obs pixels --seeds 3 --steps 300000
+    .venv/bin/python benchmarks/sac_learning.py --obs state --seeds 3 --precision bf16
     .venv/bin/python benchmarks/sac_learning.py --from runs/compare-valve-state   # print a finished compare
 """
 
@@ -19,6 +20,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 import dexsac  # noqa: E402,F401
 from _common import machine_line  # noqa: E402
+from dexsac.agents.sac import SACConfig  # noqa: E402
 from dexsac.compare import CompareConfig, load_results, run_compare  # noqa: E402
 
 CASES = {"state": "dexsac/ValveTurnFixed-v0", "pixels": "dexsac/ValveTurnRandom-v0"}
@@ -46,7 +48,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=150_000)
     parser.add_argument("--eval-every", type=int, default=2500)
     parser.add_argument("--eval-episodes", type=int, default=10)
-    parser.add_argument("--out", default=None, help="compare directory (default: runs/sac-learning-<obs>)")
+    parser.add_argument("--precision", choices=["fp32", "bf16"], default="fp32", help="SACConfig.precision")
+    parser.add_argument("--workers", type=int, default=None, help="runs at once (default: one per core)")
+    parser.add_argument("--out", default=None, help="compare directory (default: runs/sac-learning-<obs>[-bf16])")
     parser.add_argument("--from", dest="existing", default=None, help="only print the SAC runs of this compare")
     args = parser.parse_args()
     print(machine_line())
@@ -56,9 +60,10 @@ def main() -> None:
     cfg = CompareConfig(
         env=CASES[args.obs], obs=args.obs, algos=("sac",), seeds=args.seeds, steps=args.steps,
         eval_every=args.eval_every, eval_episodes=args.eval_episodes, stop_when_solved=True,
-        out=args.out or f"runs/sac-learning-{args.obs}",
+        workers=args.workers,
+        out=args.out or f"runs/sac-learning-{args.obs}" + ("-bf16" if args.precision == "bf16" else ""),
     )
-    print_figures(load_results(run_compare(cfg)))
+    print_figures(load_results(run_compare(cfg, {"sac": SACConfig(precision=args.precision)})))
 
 
 if __name__ == "__main__":
