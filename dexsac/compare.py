@@ -72,7 +72,7 @@ class CompareConfig:
     stop_when_solved: bool = False
     """end each run at its first evaluation at the threshold (its time to solve is known; saves compute)"""
     extend: bool = False
-    """allow a larger --steps than DIR's compare.json holds: runs that did not solve continue to the new budget"""
+    """allow a larger --steps or --seeds than DIR's compare.json holds: unsolved runs continue, new seeds start"""
     workers: int | None = None
     """runs at once (default local: cores // torch_threads; ray: as many as the cluster schedules)"""
     backend: Literal["local", "ray"] = "local"
@@ -547,9 +547,10 @@ def _with_defaults(saved: dict) -> dict:
 def check_compare_dir(out: Path, pinned: dict, extend: bool = False) -> None:
     """Write DIR/compare.json, or refuse when it records other settings (results would mix).
 
-    With `extend`, a larger step budget is the one difference allowed: compare.json
-    then records the new budget (and the old one under "extended"), and every run
-    that has not solved continues from its checkpoint, as an interrupted run resumes.
+    With `extend`, a larger step budget and more seeds are the differences allowed:
+    compare.json then records them (and the old values under "extended"); every run
+    that has not solved continues from its checkpoint, as an interrupted run resumes,
+    and the new seeds start.
     """
     path = out / "compare.json"
     if path.exists():
@@ -560,17 +561,18 @@ def check_compare_dir(out: Path, pinned: dict, extend: bool = False) -> None:
         before, now = _flat_settings(_with_defaults(saved)), _flat_settings(pinned)
         names = list(now) + [name for name in before if name not in now]
         diffs = [n for n in names if before.get(n) != now.get(n)]
-        growing = diffs == ["steps"] and now["steps"] > before["steps"]
+        growing = bool(diffs) and all(n in ("steps", "seeds") and now[n] > before[n] for n in diffs)
         if diffs and not (extend and growing):
             changes = "; ".join(f"{n} {before.get(n)!r} -> {now.get(n)!r}" for n in diffs)
-            hint = " (add --extend to continue its runs to the larger budget)" if growing else ""
+            hint = " (add --extend to continue its runs with the larger budget or seeds)" if growing else ""
             raise DexsacError(
                 f"{out} holds a compare with other settings ({changes}){hint}; "
                 "rerun with the settings in its compare.json to resume it, or choose another --out"
             )
         if diffs:
             history = saved.get("extended", []) + [
-                {"from_steps": before["steps"], "to_steps": now["steps"], "at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+                {f"{edge}_{n}": value[n] for n in ("steps", "seeds") for edge, value in (("from", before), ("to", now))}
+                | {"at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
             ]
             _write_text(path, json.dumps({**saved, **pinned, "extended": history}, indent=2) + "\n")
         return

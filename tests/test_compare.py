@@ -253,9 +253,9 @@ def test_extend_continues_unsolved_runs_to_a_larger_budget(tmp_path):
     sac_dir = tmp_path / "cmp" / "runs" / "sac-seed0"
     assert read_steps(sac_dir) == [200, 400]
     longer = tiny_config(tmp_path / "cmp", algos=("sac",), steps=600, **never)
-    with pytest.raises(DexsacError, match=r"steps 400 -> 600\) \(add --extend"):
+    with pytest.raises(DexsacError, match=r"steps 400 -> 600\) \(add --extend to continue"):
         run_compare(longer, algos)
-    with pytest.raises(DexsacError, match="other settings"):  # extend allows a larger budget only
+    with pytest.raises(DexsacError, match="other settings"):  # extend allows a larger budget or more seeds only
         run_compare(dataclasses.replace(longer, eval_every=100, extend=True), algos)
     with pytest.raises(DexsacError, match="steps 400 -> 300"):
         run_compare(tiny_config(tmp_path / "cmp", algos=("sac",), steps=300, extend=True, **never), algos)
@@ -268,6 +268,13 @@ def test_extend_continues_unsolved_runs_to_a_larger_budget(tmp_path):
     assert pinned["settings"]["steps"] == 600 and [e["from_steps"] for e in pinned["extended"]] == [400]
     run_compare(longer, algos)  # the new budget is now the compare's own: no --extend needed
     assert json.loads((tmp_path / "cmp" / "results.json").read_text())["execution"]["runs"] == {"sac-seed0": "reused"}
+
+    run_compare(dataclasses.replace(longer, seeds=2, extend=True), algos)  # one more seed: only it is trained
+    results = json.loads((tmp_path / "cmp" / "results.json").read_text())
+    assert results["execution"]["runs"] == {"sac-seed0": "reused", "sac-seed1": "trained"}
+    assert [r["seed"] for r in results["runs"]] == [0, 1]
+    history = json.loads((tmp_path / "cmp" / "compare.json").read_text())["extended"]
+    assert [(e["from_seeds"], e["to_seeds"], e["to_steps"]) for e in history] == [(1, 1, 600), (1, 2, 600)]
 
 
 def test_a_compare_json_without_newer_settings_is_read_with_their_defaults(tmp_path):
