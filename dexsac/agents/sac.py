@@ -71,7 +71,7 @@ class SACConfig:
     augment_pad: int = 4
     """Maximum shift, in pixels, of the augmentation."""
     precision: Literal["fp32", "bf16"] = "fp32"
-    """"bf16": encoder convs and hidden layers under bfloat16 autocast (faster on AVX512-BF16/AMX CPUs, GPUs); outputs, losses, weights float32."""
+    """Compute precision: "bf16" runs encoder convs and hidden layers under bfloat16 autocast (faster on AVX512-BF16/AMX CPUs and GPUs); outputs, losses and weights stay float32."""
 
     def to_dict(self) -> dict:
         return asdict(self)
