@@ -535,13 +535,13 @@ def _with_defaults(saved: dict) -> dict:
     """compare.json of an older dexsac lacks settings added since: they take their defaults, as its runs did."""
     from dexsac.train import ALGORITHMS
 
-    defaults = _jsonable({k: v for k, v in asdict(CompareConfig(env="")).items() if k not in EXECUTION_SETTINGS})
-    settings = {k: v for k, v in defaults.items() if k not in ("env", "out")} | saved.get("settings", {})
-    algo_configs = {
-        algo: (_jsonable(asdict(ALGORITHMS[algo].config_cls())) if algo in ALGORITHMS else {}) | config
-        for algo, config in saved.get("algo_configs", {}).items()
+    algos = tuple(saved.get("algo_configs", {}))
+    defaults = experiment_settings(CompareConfig(env="", algos=algos), {a: ALGORITHMS[a].config_cls() for a in algos})
+    return {
+        **saved,
+        "settings": defaults["settings"] | saved.get("settings", {}),
+        "algo_configs": {a: defaults["algo_configs"][a] | c for a, c in saved.get("algo_configs", {}).items()},
     }
-    return {**saved, "settings": settings, "algo_configs": algo_configs}
 
 
 def check_compare_dir(out: Path, pinned: dict, extend: bool = False) -> None:

@@ -223,7 +223,8 @@ class ReplayBuffer:
         back = np.arange(k - 1, -1, -1)  # oldest first, as the env concatenates them
         back = np.minimum(back[None, :], self.step_in_episode[idx][:, None])
         frames = self.frames[(idx[:, None] - back) % self.capacity]  # (B, k, H, W, C)
-        return np.ascontiguousarray(frames.transpose(0, 2, 3, 1, 4)).reshape(*frames.shape[:1], *frames.shape[2:4], -1)
+        b, _, h, w, _ = frames.shape
+        return frames.transpose(0, 2, 3, 1, 4).reshape(b, h, w, -1)  # a contiguous copy, stacks on the last axis
 
     def _obs(self, idx: np.ndarray):
         vector = torch.from_numpy(self.vectors[idx]) if self.vectors is not None else None

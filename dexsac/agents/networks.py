@@ -52,9 +52,9 @@ def random_shift(pixels: torch.Tensor, pad: int = 4, generator: torch.Generator 
 
     Works on any dtype (uint8 included) and draws one integer shift per image, so
     every output pixel is an input pixel moved by at most `pad` in each axis. The
-    padding is never materialised: clamped gather indices replicate the edges.
-    Takes and returns (B, C, H, W); the gather runs on the channels-last memory
-    the replay buffer hands out, so no layout conversion is made on that path.
+    padding is never materialised: clamped indices replicate the edges.
+    Takes and returns (B, C, H, W); the pixels are selected from the channels-last
+    memory the replay buffer hands out, so no layout conversion is made on that path.
     """
     if pad <= 0:
         return pixels
@@ -246,9 +246,12 @@ class Actor(nn.Module):
         self.bf16 = bf16
 
     def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        *hidden, output = self.net  # not self.net[:-1]: slicing builds a new Sequential on every call
+        h = features
         with hidden_autocast(features.device, self.bf16):
-            h = self.net[:-1](features)
-        mean, raw_log_std = self.net[-1](h.float()).chunk(2, dim=-1)
+            for layer in hidden:
+                h = layer(h)
+        mean, raw_log_std = output(h.float()).chunk(2, dim=-1)
         # tanh keeps gradients alive at the bounds, where a hard clamp would zero them.
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(raw_log_std) + 1.0)
         return mean, log_std
