@@ -532,11 +532,14 @@ def _flat_settings(pinned: dict) -> dict:
 
 
 def _with_defaults(saved: dict) -> dict:
-    """compare.json of an older dexsac lacks settings added since: they take their defaults, as its runs did."""
+    """compare.json of an older dexsac lacks settings added since: they read as what its runs did (default or MISSING_MEANS)."""
     from dexsac.train import ALGORITHMS
 
     algos = tuple(saved.get("algo_configs", {}))
-    defaults = experiment_settings(CompareConfig(env="", algos=algos), {a: ALGORITHMS[a].config_cls() for a in algos})
+    configs = {a: ALGORITHMS[a].config_cls() for a in algos}
+    defaults = experiment_settings(CompareConfig(env="", algos=algos), configs)
+    for algo, config in configs.items():  # where a setting's absence meant other than its default
+        defaults["algo_configs"][algo] |= getattr(config, "MISSING_MEANS", {})
     return {
         **saved,
         "settings": defaults["settings"] | saved.get("settings", {}),

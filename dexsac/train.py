@@ -46,6 +46,7 @@ from tqdm import tqdm
 
 from dexsac.agents.ppo import PPO, PPOConfig, make_vector_env
 from dexsac.agents.sac import SAC, SACConfig
+from dexsac.allocator import keep_freed_memory
 from dexsac.envs import DEFAULT_FRAME_STACK, DEFAULT_IMAGE_SIZE, make_env
 from dexsac.errors import DexsacError
 from dexsac.evaluate import evaluate
@@ -375,7 +376,8 @@ def _from_dict(cls, data: dict):
     unknown = set(data) - set(names)
     if unknown:
         raise DexsacError(f"config.json has settings this dexsac does not know: {sorted(unknown)}")
-    kwargs = {}
+    # A setting added since the file was written: its default, or what its absence meant (MISSING_MEANS).
+    kwargs = {k: v for k, v in getattr(cls, "MISSING_MEANS", {}).items() if k not in data}
     for key, value in data.items():
         f = names[key]
         default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
@@ -682,6 +684,7 @@ def train(cfg: TrainConfig, algo_cfg=None) -> Path:
         return run_dir  # it already reached its success target: nothing left to do
 
     torch.set_num_threads(cfg.torch_threads)
+    keep_freed_memory()  # ~20% faster pixel updates (dexsac/allocator.py)
     random.seed(cfg.seed)
     np.random.seed(cfg.seed % 2**32)
     torch.manual_seed(cfg.seed)

@@ -1,9 +1,12 @@
 """Soft Actor-Critic (Haarnoja et al. 2018, "SAC Algorithms and Applications"), state or pixels.
 
 Pixels follow the SAC-AE / DrQ routing: one encoder is shared by actor and
-critics, the critic loss alone trains it, the actor sees detached features, and
-the target critics read a slowly-moving target encoder. Proprioception is
-appended after the encoder (see `ObservationEncoder`).
+critics, the critic loss alone trains it, and the actor sees detached features.
+By default the target critics read the online encoder's features of the next
+observation, the same features the next action is drawn from (DrQ-v2: one encoder
+pass per update fewer); `target_encoder=True` gives them a slowly-moving copy of
+the encoder instead (SAC-AE, DrQ). Proprioception is appended after the encoder
+(see `ObservationEncoder`).
 
 One update (`SAC.update`) reads top to bottom:
     update_critic  -> J_Q = E[(Q_i(s,a) - y)^2],  y = r + gamma (1 - d) (min_j Q'_j(s',a') - alpha log pi(a'|s'))
@@ -17,7 +20,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import asdict, dataclass
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 import torch
@@ -64,14 +67,19 @@ class SACConfig:
     """Filters per conv layer; None keeps the preset's (compact 8, paper 4, drq 32)."""
     feature_dim: int = 50
     """Width of the encoder's Linear-LayerNorm-tanh projection (SAC-AE); 0 feeds raw conv features."""
+    target_encoder: bool = False
+    """Target critics read a Polyak-averaged copy of the encoder (SAC-AE, DrQ); off: the online encoder's next-obs features (DrQ-v2)."""
     encoder_tau: float = 0.05
-    """Polyak rate of the target encoder (SAC-AE)."""
+    """Polyak rate of the target encoder (SAC-AE), with `target_encoder`."""
     augment: bool = True
     """Random-shift augmentation of obs and next_obs pixels in updates (DrQ)."""
     augment_pad: int = 4
     """Maximum shift, in pixels, of the augmentation."""
     precision: Literal["fp32", "bf16"] = "fp32"
     """Compute precision: "bf16" runs encoder convs and hidden layers under bfloat16 autocast (faster on AVX512-BF16/AMX CPUs and GPUs); outputs, losses and weights stay float32."""
+
+    # What a config saved before a setting existed meant by its absence, where that is not today's default.
+    MISSING_MEANS: ClassVar[dict] = {"target_encoder": True}  # runs before Dec 13 2026 had a target encoder
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -123,7 +131,9 @@ class SAC:
         self.actor = Actor(feat, self.action_dim, cfg.hidden_sizes, bf16=bf16).to(self.device)
         self.critic = TwinQ(feat + self.action_dim, cfg.hidden_sizes, bf16=bf16).to(self.device)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
-        self.target_encoder = copy.deepcopy(self.encoder).requires_grad_(False)
+        self.target_encoder = (
+            copy.deepcopy(self.encoder).requires_grad_(False) if self.pixels and cfg.target_encoder else None
+        )
         self.log_alpha = torch.tensor(math.log(cfg.init_alpha), device=self.device, requires_grad=True)
 
         # Fused Adam: one kernel per parameter group (CPU and CUDA, torch >= 2.4); ~5% faster than foreach here.
@@ -184,7 +194,7 @@ class SAC:
                 metrics |= self.update_alpha(metrics["entropy"])
         if self.num_updates % self.config.target_update_every == 0:
             soft_update(self.target_critic, self.critic, self.config.tau)
-            if self.pixels:
+            if self.target_encoder is not None:
                 soft_update(self.target_encoder, self.encoder, self.config.encoder_tau)
         metrics["alpha"] = self.alpha.item()
         return metrics
@@ -194,8 +204,9 @@ class SAC:
         if features is None:
             features = self.encoder(batch.obs)
         with torch.no_grad():
-            next_action, next_log_prob = self.actor.sample(self.encoder(batch.next_obs))
-            target_features = self.target_encoder(batch.next_obs) if self.pixels else self.encoder(batch.next_obs)
+            next_features = self.encoder(batch.next_obs)
+            next_action, next_log_prob = self.actor.sample(next_features)
+            target_features = next_features if self.target_encoder is None else self.target_encoder(batch.next_obs)
             next_q = self.target_critic(target_features, next_action).min(dim=0).values
             soft_value = next_q - self.alpha * next_log_prob  # V(s') = min Q'(s', a') - alpha log pi(a'|s')
             target = batch.reward + self.config.gamma * batch.not_done * soft_value
@@ -235,10 +246,9 @@ class SAC:
     # ------------------------------------------------------------------ checkpoints
 
     def state_dict(self) -> dict:
-        return {
+        state = {
             "config": self.config.to_dict(),
             "encoder": self.encoder.state_dict(),
-            "target_encoder": self.target_encoder.state_dict(),
             "actor": self.actor.state_dict(),
             "critic": self.critic.state_dict(),
             "target_critic": self.target_critic.state_dict(),
@@ -248,10 +258,15 @@ class SAC:
             "alpha_optimizer": self.alpha_optimizer.state_dict(),
             "num_updates": self.num_updates,
         }
+        if self.target_encoder is not None:
+            state["target_encoder"] = self.target_encoder.state_dict()
+        return state
 
     def load_state_dict(self, state: dict) -> None:
-        for name in ("encoder", "target_encoder", "actor", "critic", "target_critic"):
+        for name in ("encoder", "actor", "critic", "target_critic"):
             getattr(self, name).load_state_dict(state[name])
+        if self.target_encoder is not None:
+            self.target_encoder.load_state_dict(state["target_encoder"])
         with torch.no_grad():
             self.log_alpha.copy_(torch.as_tensor(state["log_alpha"]))
         self.critic_optimizer.load_state_dict(state["critic_optimizer"])
