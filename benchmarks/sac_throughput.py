@@ -1,10 +1,13 @@
-"""SAC gradient updates per second on this machine, from state and from pixels (compact and drq presets).
+"""SAC gradient updates per second on this machine, from state and from pixels (each encoder preset).
 
 Each case builds its replay buffer, fills it with random transitions, warms up,
 then times a fixed number of `SAC.update(buffer.sample(...))` calls: sampling is
-part of the figure because it is part of every training step.
+part of the figure because it is part of every training step. The cases run in
+interleaved rounds; each pixel case prints its median rate and its median ratio to
+the state case's rate in the same round.
 
-    .venv/bin/python benchmarks/sac_throughput.py [--threads N] [--updates N] [--device cpu|cuda] [--precisions fp32 bf16]
+    .venv/bin/python benchmarks/sac_throughput.py [--threads N] [--updates N] [--rounds N] [--device cpu|cuda]
+        [--precisions fp32 bf16] [--cases NAME ...] [--train-steps 0]
 
 Then the whole training loop (env step, replay, one update per step) of dexsac's SAC
 and of Stable-Baselines3's SAC (same 256x256 networks, batch 256) on the valve env,
@@ -23,28 +26,20 @@ import torch
 from gymnasium import spaces
 
 from dexsac.agents.sac import SAC, SACConfig
+from dexsac.allocator import keep_freed_memory
 from dexsac.replay import ReplayBuffer
 
 ACTIONS = spaces.Box(-1.0, 1.0, (9,), np.float32)
 PROPRIO = spaces.Box(-np.inf, np.inf, (18,), np.float32)
+PIXELS_32 = spaces.Dict({"pixels": spaces.Box(0, 255, (32, 32, 3), np.uint8), "proprio": PROPRIO})
+STATE = "state (obs 21, act 9)"
 CASES = {
-    # name: (observation space, frame stack, encoder preset)
-    "state (obs 21, act 9)": (spaces.Box(-np.inf, np.inf, (21,), np.float32), 1, "compact"),
-    "pixels compact (32x32x3 + proprio 18)": (
-        spaces.Dict({"pixels": spaces.Box(0, 255, (32, 32, 3), np.uint8), "proprio": PROPRIO}),
-        1,
-        "compact",
-    ),
-    "pixels paper (32x32x3 + proprio 18)": (
-        spaces.Dict({"pixels": spaces.Box(0, 255, (32, 32, 3), np.uint8), "proprio": PROPRIO}),
-        1,
-        "paper",
-    ),
-    "pixels drq (84x84x9, 3 frames)": (
-        spaces.Dict({"pixels": spaces.Box(0, 255, (84, 84, 9), np.uint8)}),
-        3,
-        "drq",
-    ),
+    # name: (observation space, frame stack, SACConfig settings)
+    STATE: (spaces.Box(-np.inf, np.inf, (21,), np.float32), 1, {}),
+    "pixels compact (32x32x3 + proprio 18)": (PIXELS_32, 1, {"encoder": "compact"}),
+    "pixels compact, target encoder (SAC-AE)": (PIXELS_32, 1, {"encoder": "compact", "target_encoder": True}),
+    "pixels paper (32x32x3 + proprio 18)": (PIXELS_32, 1, {"encoder": "paper"}),
+    "pixels drq (84x84x9, 3 frames)": (spaces.Dict({"pixels": spaces.Box(0, 255, (84, 84, 9), np.uint8)}), 3, {"encoder": "drq"}),
 }
 
 
@@ -59,12 +54,12 @@ def filled_buffer(space: spaces.Space, frame_stack: int, size: int, rng: np.rand
 
 
 def updates_per_second(
-    space: spaces.Space, frame_stack: int, encoder: str, updates: int, warmup: int, device: str, batch_size: int,
+    space: spaces.Space, frame_stack: int, settings: dict, updates: int, warmup: int, device: str, batch_size: int,
     precision: str = "fp32",
 ) -> float:
     rng = np.random.default_rng(0)
     buffer = filled_buffer(space, frame_stack, 2_000, rng)
-    config = SACConfig(encoder=encoder, batch_size=batch_size, precision=precision)
+    config = SACConfig(**settings, batch_size=batch_size, precision=precision)
     agent = SAC(space, ACTIONS, config, device=device)
     for _ in range(warmup):
         agent.update(buffer.sample(batch_size, rng))
@@ -145,32 +140,41 @@ def compare_with_sb3(env_id: str, learning_starts: int, steps: int, rounds: int,
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
-    parser.add_argument("--updates", type=int, default=200, help="timed updates per case (pixels drq: a tenth)")
+    parser.add_argument("--updates", type=int, default=200, help="timed updates per case and round (drq: a tenth)")
     parser.add_argument("--warmup", type=int, default=20)
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--cases", nargs="*", default=list(CASES), help="subset of case names")
     parser.add_argument("--env", default="dexsac/ValveTurnFixed-v0", help="env of the training-loop comparison")
-    parser.add_argument("--train-steps", type=int, default=2000, help="timed learning steps per training run")
-    parser.add_argument("--rounds", type=int, default=2, help="interleaved rounds of ours vs SB3")
+    parser.add_argument("--train-steps", type=int, default=2000, help="timed learning steps per training run (0: none)")
+    parser.add_argument("--rounds", type=int, default=2, help="interleaved rounds of the cases, and of ours vs SB3")
     parser.add_argument("--precisions", nargs="+", default=["fp32", "bf16"], help="SACConfig.precision values")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    keep_freed_memory()  # as `dexsac train` does
     print(
         f"machine: {platform.machine()} {os.cpu_count()} cpus, torch {torch.__version__}, "
         f"threads {torch.get_num_threads()}, device {args.device}, batch {args.batch_size}"
     )
-    for name in args.cases:
-        space, frame_stack, encoder = CASES[name]
-        slow = encoder == "drq" and args.device == "cpu"
-        n = max(args.updates // 10, 5) if slow else args.updates
-        for precision in args.precisions:
-            rate = updates_per_second(
-                space, frame_stack, encoder, n, max(args.warmup // 10, 2) if slow else args.warmup, args.device,
-                args.batch_size, precision,
-            )
-            print(f"{name + ', ' + precision:46s} {rate:8.1f} updates/s  ({n} timed updates)")
-    compare_with_sb3(args.env, 1000, args.train_steps, args.rounds, args.precisions)
+    # Interleaved rounds, medians: this host's speed drifts between minutes, a ratio within a round does not.
+    rates: dict[tuple[str, str], list[float]] = {(name, p): [] for name in args.cases for p in args.precisions}
+    for _ in range(args.rounds):
+        for name in args.cases:
+            space, frame_stack, settings = CASES[name]
+            slow = settings.get("encoder") == "drq" and args.device == "cpu"
+            for precision in args.precisions:
+                rates[name, precision].append(updates_per_second(
+                    space, frame_stack, settings, max(args.updates // 10, 5) if slow else args.updates,
+                    max(args.warmup // 10, 2) if slow else args.warmup, args.device, args.batch_size, precision,
+                ))
+    for (name, precision), rate in rates.items():
+        line = f"{name + ', ' + precision:52s} {np.median(rate):8.1f} updates/s (median of {len(rate)})"
+        if name != STATE and (STATE, precision) in rates:
+            ratio = np.median(np.array(rate) / np.array(rates[STATE, precision]))  # per round, then the median
+            line += f"  {ratio:.2f}x state"
+        print(line)
+    if args.train_steps:
+        compare_with_sb3(args.env, 1000, args.train_steps, args.rounds, args.precisions)
 
 
 if __name__ == "__main__":

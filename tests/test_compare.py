@@ -277,16 +277,21 @@ def test_extend_continues_unsolved_runs_to_a_larger_budget(tmp_path):
     assert [(e["from_seeds"], e["to_seeds"], e["to_steps"]) for e in history] == [(1, 1, 600), (1, 2, 600)]
 
 
-def test_a_compare_json_without_newer_settings_is_read_with_their_defaults(tmp_path):
+def test_a_compare_json_without_newer_settings_reads_them_as_its_runs_had_them(tmp_path):
     out = tmp_path / "cmp"
     cfg = tiny_config(out, algos=("sac",))
     pinned = experiment_settings(cfg, {"sac": SACConfig(**TINY_SAC)})
-    del pinned["algo_configs"]["sac"]["precision"], pinned["settings"]["stop_when_solved"]  # as an older dexsac wrote
+    sac = pinned["algo_configs"]["sac"]
+    del sac["precision"], sac["target_encoder"], pinned["settings"]["stop_when_solved"]  # as an older dexsac wrote
     out.mkdir()
     (out / "compare.json").write_text(json.dumps(pinned))
-    check_compare_dir(out, experiment_settings(cfg, {"sac": SACConfig(**TINY_SAC)}))  # the defaults: same compare
+    # Its SAC runs had a target encoder (SACConfig.MISSING_MEANS); the other settings were today's defaults.
+    old_routing = {"sac": SACConfig(**TINY_SAC, target_encoder=True)}
+    check_compare_dir(out, experiment_settings(cfg, old_routing))
+    with pytest.raises(DexsacError, match="sac.target_encoder True -> False"):
+        check_compare_dir(out, experiment_settings(cfg, {"sac": SACConfig(**TINY_SAC)}))
     with pytest.raises(DexsacError, match="sac.precision 'fp32' -> 'bf16'"):
-        check_compare_dir(out, experiment_settings(cfg, {"sac": SACConfig(**TINY_SAC, precision="bf16")}))
+        check_compare_dir(out, experiment_settings(cfg, {"sac": SACConfig(**TINY_SAC, target_encoder=True, precision="bf16")}))
 
 
 def test_a_second_compare_in_the_same_directory_is_refused_while_one_runs(tmp_path):

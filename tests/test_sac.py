@@ -134,6 +134,16 @@ def test_random_shift_keeps_shape_and_shifts_by_at_most_pad():
     assert torch.equal(*same)
 
 
+@pytest.mark.parametrize("pad", [1, 4])
+def test_random_shift_is_the_replicate_padded_crop_at_the_drawn_offsets(pad):
+    images = torch.randint(0, 256, (5, 3, 9, 7), dtype=torch.uint8)  # not square: rows and columns kept apart
+    out = random_shift(images.contiguous(memory_format=torch.channels_last), pad, torch.Generator().manual_seed(0))
+    shift = torch.randint(0, 2 * pad + 1, (5, 2), generator=torch.Generator().manual_seed(0))  # the same draws
+    padded = torch.nn.functional.pad(images.float(), (pad,) * 4, mode="replicate").to(torch.uint8)
+    for img, (dy, dx), shifted in zip(padded, shift.tolist(), out):
+        assert torch.equal(shifted, img[:, dy : dy + 9, dx : dx + 7])
+
+
 @pytest.mark.parametrize("side", [8, 9])
 def test_fast_max_pool_equals_max_pool2d(side):
     x = torch.randn(3, 4, side, side)
@@ -205,6 +215,33 @@ def test_critic_trains_the_encoder_and_the_actor_does_not(proprio, monkeypatch):
     agent.update(batch)  # critic step only
     assert changed(before_encoder, agent.encoder) and changed(before_critic, agent.critic)
     assert not changed(before_actor, agent.actor)
+
+
+@pytest.mark.parametrize("target_encoder", [False, True])
+def test_target_critics_read_the_online_encoder_or_its_polyak_copy(target_encoder):
+    space = pixel_space(True)
+    agent = SAC(space, ACTIONS, SACConfig(**SMALL, target_encoder=target_encoder, augment=False))
+    assert (agent.target_encoder is not None) == target_encoder
+    assert ("target_encoder" in agent.state_dict()) == target_encoder
+    if target_encoder:
+        with torch.no_grad():  # make the copy differ from the online encoder, so the two routings differ
+            for p in agent.target_encoder.parameters():
+                p.add_(0.5 * torch.randn_like(p))
+    batch = random_batch(space)
+    with torch.no_grad():
+        torch.manual_seed(7)
+        next_features = agent.encoder(batch.next_obs)
+        next_action, next_log_prob = agent.actor.sample(next_features)
+        target_features = agent.target_encoder(batch.next_obs) if target_encoder else next_features
+        next_q = agent.target_critic(target_features, next_action).min(dim=0).values
+        y = batch.reward + agent.config.gamma * batch.not_done * (next_q - agent.alpha * next_log_prob)
+        expected = (agent.critic(agent.encoder(batch.obs), batch.action) - y).pow(2).mean(dim=1).sum().item()
+    torch.manual_seed(7)
+    assert agent.update_critic(batch)["critic_loss"] == pytest.approx(expected, rel=1e-6)
+    if target_encoder:
+        before = params(agent.target_encoder)
+        agent.update(batch)
+        assert changed(before, agent.target_encoder)
 
 
 def test_actor_step_leaves_critic_weights_without_gradients():

@@ -14,7 +14,15 @@ import pytest
 from dexsac.agents.sac import SACConfig
 from dexsac.errors import DexsacError
 from dexsac.evaluate import evaluate_run
-from dexsac.train import METRIC_COLUMNS, MetricsLog, TrainConfig, latest_checkpoint, load_checkpoint, train
+from dexsac.train import (
+    METRIC_COLUMNS,
+    MetricsLog,
+    TrainConfig,
+    latest_checkpoint,
+    load_checkpoint,
+    load_run_config,
+    train,
+)
 
 CONTRACT_COLUMNS = ["step", "wall_time_s", "robot_time_s", "eval_return", "eval_success_rate", "alpha", "steps_per_s"]
 
@@ -101,6 +109,17 @@ def test_resume_with_changed_settings_is_refused(run_dir, tmp_path):
     shutil.copytree(run_dir, copy)
     with pytest.raises(DexsacError, match="batch_size 32 -> 64"):
         train(*tiny(copy, steps=400, resume=True, batch_size=64))
+
+
+def test_a_config_json_without_newer_settings_reads_them_as_its_run_had_them(run_dir, tmp_path):
+    copy = tmp_path / "copy"
+    shutil.copytree(run_dir, copy)
+    config = json.loads((copy / "config.json").read_text())
+    assert load_run_config(copy)[1].target_encoder is False  # today's default, written out
+    del config["algo_config"]["target_encoder"], config["algo_config"]["precision"]  # as an older dexsac wrote
+    (copy / "config.json").write_text(json.dumps(config))
+    _, sac = load_run_config(copy)
+    assert sac.target_encoder is True and sac.precision == "fp32"  # runs before the setting had a target encoder
 
 
 def test_resume_continues_and_recomputes_rows_past_the_checkpoint(run_dir, tmp_path):
