@@ -11,7 +11,9 @@ the state case's rate in the same round.
 
 Then the whole training loop (env step, replay, one update per step) of dexsac's SAC
 and of Stable-Baselines3's SAC (same 256x256 networks, batch 256) on the valve env,
-interleaved, with their ratio: SB3 is installed by `make bench` for this only.
+interleaved, each run in a fresh process, with their ratio: SB3 is installed by `make
+bench` for this only. SB3 runs with glibc's malloc as it ships (`--sb3-tuned-malloc`: with
+the tuning `dexsac train` applies, `dexsac/allocator.py`).
 """
 
 from __future__ import annotations
@@ -115,14 +117,40 @@ def sb3_training_steps_per_second(env_id: str, learning_starts: int, steps: int)
     return steps / (time.perf_counter() - start)
 
 
-def compare_with_sb3(env_id: str, learning_starts: int, steps: int, rounds: int, precisions: list[str]) -> None:
-    """Training steps/s of ours (per precision) and SB3's on `env_id`, interleaved rounds, medians, ratios."""
+def _fresh_process(threads: int, tuned_malloc: bool, fn, *args):
+    """fn(*args) in a new interpreter: each training run starts from a clean heap, with glibc's
+    malloc as shipped, or tuned as `dexsac train` tunes it (mallopt is process-wide)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        return pool.submit(_run_in_child, threads, tuned_malloc, fn, *args).result()
+
+
+def _run_in_child(threads: int, tuned_malloc: bool, fn, *args):
+    torch.set_num_threads(threads)
+    if tuned_malloc:
+        keep_freed_memory()
+    return fn(*args)
+
+
+def compare_with_sb3(
+    env_id: str, learning_starts: int, steps: int, rounds: int, precisions: list[str], sb3_tuned_malloc: bool
+) -> None:
+    """Training steps/s of ours (per precision) and SB3's on `env_id`, interleaved rounds, medians, ratios.
+
+    Every run gets a fresh process. Ours tunes malloc (`dexsac train` does); SB3 runs with glibc's
+    malloc as it ships, or with ours given `sb3_tuned_malloc`.
+    """
+    threads = torch.get_num_threads()
     ours: dict[str, list[float]] = {p: [] for p in precisions}
     theirs: list[float] = []
     for _ in range(rounds):
         for precision in precisions:
-            ours[precision].append(training_steps_per_second(env_id, learning_starts, steps, precision))
-        sb3 = sb3_training_steps_per_second(env_id, learning_starts, steps)
+            ours[precision].append(
+                _fresh_process(threads, True, training_steps_per_second, env_id, learning_starts, steps, precision)
+            )
+        sb3 = _fresh_process(threads, sb3_tuned_malloc, sb3_training_steps_per_second, env_id, learning_starts, steps)
         if sb3 is None:
             print("SB3 not installed (make bench installs it): no comparison")
             break
@@ -131,10 +159,13 @@ def compare_with_sb3(env_id: str, learning_starts: int, steps: int, rounds: int,
         name = f"dexsac SAC {precision} training, {env_id}"
         print(f"{name:46s} {np.median(rates):8.1f} env steps/s (median of {len(rates)})")
     if theirs:
-        name = f"SB3 SAC training, {env_id}"
+        malloc = "tuned" if sb3_tuned_malloc else "glibc's"
+        name = f"SB3 SAC training ({malloc} malloc), {env_id}"
         print(f"{name:46s} {np.median(theirs):8.1f} env steps/s (median of {len(theirs)})")
         for precision, rates in ours.items():
-            print(f"ratio dexsac {precision} / SB3: {np.median(rates) / np.median(theirs):.2f}")
+            # Per round, then the median: the host drifts between rounds.
+            ratio = np.median(np.array(rates[: len(theirs)]) / np.array(theirs))
+            print(f"ratio dexsac {precision} / SB3: {ratio:.2f}")
 
 
 def main() -> None:
@@ -148,6 +179,9 @@ def main() -> None:
     parser.add_argument("--env", default="dexsac/ValveTurnFixed-v0", help="env of the training-loop comparison")
     parser.add_argument("--train-steps", type=int, default=2000, help="timed learning steps per training run (0: none)")
     parser.add_argument("--rounds", type=int, default=2, help="interleaved rounds of the cases, and of ours vs SB3")
+    parser.add_argument(
+        "--sb3-tuned-malloc", action="store_true", help="give SB3's process dexsac's malloc tuning too (like for like)"
+    )
     parser.add_argument("--precisions", nargs="+", default=["fp32", "bf16"], help="SACConfig.precision values")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -174,7 +208,7 @@ def main() -> None:
             line += f"  {ratio:.2f}x state"
         print(line)
     if args.train_steps:
-        compare_with_sb3(args.env, 1000, args.train_steps, args.rounds, args.precisions)
+        compare_with_sb3(args.env, 1000, args.train_steps, args.rounds, args.precisions, args.sb3_tuned_malloc)
 
 
 if __name__ == "__main__":

@@ -1,11 +1,11 @@
 """Keep freed memory in the process instead of handing it back to the kernel (glibc only).
 
-glibc serves every allocation above its mmap threshold (128 KiB, growing to a few MiB)
-with fresh pages and trims the heap top as soon as it is freed, so each SAC update's
-batch-sized tensors (a 256 x 3 x 32 x 32 float image batch is 3 MiB) are page-faulted
-in again, zero-filled, every time: thousands of page faults per pixel update,
-a fifth of its time here. With a 32 MiB mmap threshold and no trimming, freed blocks are
-reused; the process keeps its peak heap (tens of MiB more for a pixel run).
+glibc serves allocations above its mmap threshold (128 KiB, adapting up to a few MiB) with
+fresh pages, and trims free memory from the top of the heap past its trim threshold, so a
+SAC update's batch-sized tensors (a 256 x 3 x 32 x 32 float image batch is 3 MiB) are
+page-faulted in and zero-filled again on every update: thousands of page faults per pixel
+update, a fifth of its time here (BENCHMARKS.md). With a 32 MiB mmap threshold and no
+trimming below 1 GiB, freed blocks are reused; the process keeps its peak heap instead.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import ctypes.util
 import sys
 
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
-_MMAP_THRESHOLD_MAX = 32 << 20  # glibc's upper limit on 64-bit (HEAP_MAX_SIZE / 2)
+_MMAP_THRESHOLD_MAX = 32 << 20  # the documented upper limit on 64-bit systems (mallopt(3))
 
 
 def keep_freed_memory() -> bool:
