@@ -533,17 +533,16 @@ def _flat_settings(pinned: dict) -> dict:
 
 def _with_defaults(saved: dict) -> dict:
     """compare.json of an older dexsac lacks settings added since: they read as what its runs did (default or MISSING_MEANS)."""
-    from dexsac.train import ALGORITHMS
+    from dexsac.train import ALGORITHMS, _from_dict
 
-    algos = tuple(saved.get("algo_configs", {}))
-    configs = {a: ALGORITHMS[a].config_cls() for a in algos}
+    algos = tuple(a for a in saved.get("algo_configs", {}) if a in ALGORITHMS)  # an unknown one shows as a difference
+    # The config an empty config.json reads as: what a setting's absence means is kept in one place (_from_dict).
+    configs = {a: _from_dict(ALGORITHMS[a].config_cls, {}) for a in algos}
     defaults = experiment_settings(CompareConfig(env="", algos=algos), configs)
-    for algo, config in configs.items():  # where a setting's absence meant other than its default
-        defaults["algo_configs"][algo] |= getattr(config, "MISSING_MEANS", {})
     return {
         **saved,
         "settings": defaults["settings"] | saved.get("settings", {}),
-        "algo_configs": {a: defaults["algo_configs"][a] | c for a, c in saved.get("algo_configs", {}).items()},
+        "algo_configs": {a: defaults["algo_configs"].get(a, {}) | c for a, c in saved.get("algo_configs", {}).items()},
     }
 
 
