@@ -532,17 +532,20 @@ def _flat_settings(pinned: dict) -> dict:
 
 
 def _with_defaults(saved: dict) -> dict:
-    """compare.json of an older dexsac lacks settings added since: they read as what its runs did (default or MISSING_MEANS)."""
+    """compare.json's settings as today's: what an older dexsac meant where it wrote less (train._from_dict)."""
     from dexsac.train import ALGORITHMS, _from_dict
 
     algos = tuple(a for a in saved.get("algo_configs", {}) if a in ALGORITHMS)  # an unknown one shows as a difference
-    # The config an empty config.json reads as: what a setting's absence means is kept in one place (_from_dict).
-    configs = {a: _from_dict(ALGORITHMS[a].config_cls, {}) for a in algos}
-    defaults = experiment_settings(CompareConfig(env="", algos=algos), configs)
+    configs = {}
+    for a in algos:
+        names = {f.name for f in dataclasses.fields(ALGORITHMS[a].config_cls)}
+        configs[a] = _from_dict(ALGORITHMS[a].config_cls, {k: v for k, v in saved["algo_configs"][a].items() if k in names})
+    read = experiment_settings(CompareConfig(env="", algos=algos), configs)
     return {
         **saved,
-        "settings": defaults["settings"] | saved.get("settings", {}),
-        "algo_configs": {a: defaults["algo_configs"].get(a, {}) | c for a, c in saved.get("algo_configs", {}).items()},
+        "settings": read["settings"] | saved.get("settings", {}),
+        # a setting this dexsac does not know stays as saved, and shows as a difference
+        "algo_configs": {a: c | read["algo_configs"].get(a, {}) for a, c in saved.get("algo_configs", {}).items()},
     }
 
 

@@ -376,8 +376,9 @@ def _from_dict(cls, data: dict):
     unknown = set(data) - set(names)
     if unknown:
         raise DexsacError(f"config.json has settings this dexsac does not know: {sorted(unknown)}")
-    # A setting added since the file was written: its default, or what its absence meant (MISSING_MEANS).
-    kwargs = {k: v for k, v in getattr(cls, "MISSING_MEANS", {}).items() if k not in data}
+    # What an older dexsac meant where it wrote less (read_saved); a setting still absent takes its default.
+    data = cls.read_saved(data) if hasattr(cls, "read_saved") else data
+    kwargs = {}
     for key, value in data.items():
         f = names[key]
         default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default

@@ -283,15 +283,19 @@ def test_a_compare_json_without_newer_settings_reads_them_as_its_runs_had_them(t
     pinned = experiment_settings(cfg, {"sac": SACConfig(**TINY_SAC)})
     sac = pinned["algo_configs"]["sac"]
     del sac["precision"], sac["target_encoder"], pinned["settings"]["stop_when_solved"]  # as an older dexsac wrote
+    sac["encoder_filters"] = None  # "the preset's", as an older dexsac wrote it
     out.mkdir()
     (out / "compare.json").write_text(json.dumps(pinned))
-    # Its SAC runs had a target encoder (SACConfig.MISSING_MEANS); the other settings were today's defaults.
-    old_routing = {"sac": SACConfig(**TINY_SAC, target_encoder=True)}
-    check_compare_dir(out, experiment_settings(cfg, old_routing))
+    # Its SAC runs had a target encoder and the compact preset's 8 filters (SACConfig.read_saved); the
+    # other settings were today's defaults.
+    old = dict(TINY_SAC, target_encoder=True, encoder_filters=8)
+    check_compare_dir(out, experiment_settings(cfg, {"sac": SACConfig(**old)}))
     with pytest.raises(DexsacError, match="sac.target_encoder True -> False"):
-        check_compare_dir(out, experiment_settings(cfg, {"sac": SACConfig(**TINY_SAC)}))
+        check_compare_dir(out, experiment_settings(cfg, {"sac": SACConfig(**old | {"target_encoder": False})}))
+    with pytest.raises(DexsacError, match="sac.encoder_filters 8 -> 4"):
+        check_compare_dir(out, experiment_settings(cfg, {"sac": SACConfig(**old | {"encoder_filters": None})}))
     with pytest.raises(DexsacError, match="sac.precision 'fp32' -> 'bf16'"):
-        check_compare_dir(out, experiment_settings(cfg, {"sac": SACConfig(**TINY_SAC, target_encoder=True, precision="bf16")}))
+        check_compare_dir(out, experiment_settings(cfg, {"sac": SACConfig(**old, precision="bf16")}))
 
 
 def test_a_second_compare_in_the_same_directory_is_refused_while_one_runs(tmp_path):

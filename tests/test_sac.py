@@ -134,7 +134,7 @@ def test_random_shift_keeps_shape_and_shifts_by_at_most_pad():
     assert torch.equal(*same)
 
 
-@pytest.mark.parametrize("pad", [1, 4])
+@pytest.mark.parametrize("pad", [1, 3, 4, 5])  # the edge columns are copied in doubling runs
 def test_random_shift_is_the_replicate_padded_crop_at_the_drawn_offsets(pad):
     images = torch.randint(0, 256, (5, 3, 9, 7), dtype=torch.uint8)  # not square: rows and columns kept apart
     out = random_shift(images.contiguous(memory_format=torch.channels_last), pad, torch.Generator().manual_seed(0))
@@ -157,9 +157,9 @@ def test_fast_max_pool_equals_max_pool2d(side):
 
 def test_encoder_presets_output_sizes():
     compact = CompactEncoder(3, 32)
-    assert compact.repr_dim == 8 * 8 * 8
+    assert compact.repr_dim == 4 * 8 * 8  # the paper's four filters, strided: 32 -> 16 -> 8
     assert compact(torch.zeros(2, 3, 32, 32)).shape == (2, compact.repr_dim)
-    odd = CompactEncoder(3, 33)  # 33 -> 17 -> 9
+    odd = CompactEncoder(3, 33, filters=8)  # 33 -> 17 -> 9
     assert odd(torch.zeros(1, 3, 33, 33)).shape == (1, odd.repr_dim) == (1, 8 * 9 * 9)
     paper = PaperEncoder(3, 32)
     assert paper.repr_dim == 4 * 8 * 8  # the SAC paper's two 4-filter convs with 2x2 pooling

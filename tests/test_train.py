@@ -122,6 +122,19 @@ def test_a_config_json_without_newer_settings_reads_them_as_its_run_had_them(run
     assert sac.target_encoder is True and sac.precision == "fp32"  # runs before the setting had a target encoder
 
 
+def test_a_config_records_its_filter_count_and_an_older_none_reads_as_the_preset_had_then():
+    from dexsac.agents.ppo import PPOConfig
+    from dexsac.train import _from_dict
+
+    assert (SACConfig().encoder_filters, SACConfig(encoder="drq").encoder_filters) == (4, 32)
+    assert _from_dict(SACConfig, dataclasses.asdict(SACConfig())).encoder_filters == 4  # today's file reads back
+    # Written before counts were recorded: None was the preset's, and the compact preset had 8 filters.
+    assert _from_dict(SACConfig, {"encoder_filters": None}).encoder_filters == 8
+    assert _from_dict(SACConfig, {"encoder": "drq", "encoder_filters": None}).encoder_filters == 32
+    assert _from_dict(PPOConfig, {}).encoder_filters == 8  # PPO had no such setting: its compact encoder had 8
+    assert _from_dict(PPOConfig, dataclasses.asdict(PPOConfig(encoder_filters=6))).encoder_filters == 6
+
+
 def test_resume_continues_and_recomputes_rows_past_the_checkpoint(run_dir, tmp_path):
     copy = tmp_path / "copy"
     shutil.copytree(run_dir, copy)

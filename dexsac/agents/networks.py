@@ -65,8 +65,15 @@ def random_shift(pixels: torch.Tensor, pad: int = 4, generator: torch.Generator 
     padded_w = w + 2 * pad
     padded = pixels.new_empty(b, h, padded_w, c)
     padded[:, :, pad : pad + w] = nhwc
-    padded[:, :, :pad] = nhwc[:, :, :1]
-    padded[:, :, pad + w :] = nhwc[:, :, -1:]
+    # Edge columns by doubling runs of whole columns: a broadcast of one column costs 3x the rest of the shift.
+    padded[:, :, pad - 1] = nhwc[:, :, 0]
+    padded[:, :, pad + w] = nhwc[:, :, -1]
+    done = 1
+    while done < pad:
+        n = min(done, pad - done)
+        padded[:, :, pad - done - n : pad - done] = padded[:, :, pad - done : pad - done + n]
+        padded[:, :, pad + w + done : pad + w + done + n] = padded[:, :, pad + w + done - n : pad + w + done]
+        done += n
     rows = (torch.arange(h, device=pixels.device) + shift[:, :1]).clamp_(0, h - 1)  # (B, H): edge rows repeat
     # Run k starts at value k x C of the padded memory; output row (i, r) is run (i, rows[i, r], shift + pad).
     runs = padded.as_strided(((padded.numel() - w * c) // c + 1, w * c), (c, 1))
@@ -94,13 +101,29 @@ class MaxPool2x2(nn.Module):
         )
 
 
+# Filters per conv layer of each preset (ObservationEncoder's `filters` None). The compact preset had 8
+# until 2026-12-13: configs saved before then record None for "the preset's" (see `saved_filters`).
+PRESET_FILTERS = {"compact": 4, "paper": 4, "drq": 32}
+_PRESET_FILTERS_WHEN_UNRECORDED = {"compact": 8, "paper": 4, "drq": 32}
+
+
+def preset_filters(encoder: str, filters: int | None) -> int | None:
+    """`filters`, or the preset's count where None (None for an unknown preset: ObservationEncoder reports it)."""
+    return filters if filters is not None else PRESET_FILTERS.get(encoder)
+
+
+def saved_filters(encoder: str, filters: int | None) -> int | None:
+    """What a saved config's filters meant: a count, or None (written before counts were recorded) = the preset's then."""
+    return filters if filters is not None else _PRESET_FILTERS_WHEN_UNRECORDED.get(encoder)
+
+
 class PaperEncoder(nn.Module):
     """The SAC paper's image encoder: two 3x3 SAME convs, each followed by 2x2 max-pool.
 
     The paper's four filters: for 32x32 inputs the flattened output is 4 x 8 x 8 = 256 values.
     """
 
-    def __init__(self, in_channels: int, image_size: int, filters: int = 4):
+    def __init__(self, in_channels: int, image_size: int, filters: int = PRESET_FILTERS["paper"]):
         super().__init__()
         # max-pool before ReLU: the same function (ReLU is monotonic), with a quarter of the ReLU work.
         self.convs = nn.Sequential(
@@ -125,9 +148,11 @@ class CompactEncoder(nn.Module):
     does the same), so the first conv computes a quarter of the outputs and no pooling
     pass or its backward remain: on a CPU core the paper's encoder costs about three times
     as much per update (benchmarks/sac_throughput.py). 32x32 -> 16x16 -> 8x8 x filters.
+    Four filters, the paper's count: SAC and PPO learn the random-angle valve from pixels with
+    them as fast as with eight (3 seeds each, BENCHMARKS.md), at less compute per run.
     """
 
-    def __init__(self, in_channels: int, image_size: int, filters: int = 8):
+    def __init__(self, in_channels: int, image_size: int, filters: int = PRESET_FILTERS["compact"]):
         super().__init__()
         self.convs = nn.Sequential(
             nn.Conv2d(in_channels, filters, 3, stride=2, padding=1),
@@ -146,7 +171,7 @@ class CompactEncoder(nn.Module):
 class DrQEncoder(nn.Module):
     """DrQ-v2's encoder (for 84x84 frame stacks, on GPUs): 32 3x3 filters, stride 2 then three of stride 1."""
 
-    def __init__(self, in_channels: int, image_size: int, filters: int = 32):
+    def __init__(self, in_channels: int, image_size: int, filters: int = PRESET_FILTERS["drq"]):
         super().__init__()
         self.convs = nn.Sequential(
             nn.Conv2d(in_channels, filters, 3, stride=2),
@@ -202,7 +227,7 @@ class ObservationEncoder(nn.Module):
         h, w, c = observation_space["pixels"].shape
         if h != w:
             raise ValueError(f"encoders expect square images, got {h}x{w}")
-        self.conv = CONV_ENCODERS[encoder](c, h, **({"filters": filters} if filters else {}))
+        self.conv = CONV_ENCODERS[encoder](c, h, preset_filters(encoder, filters))
         # NHWC: CPU max-pool and conv kernels run several times faster on it (5x for the pool).
         self.conv.to(memory_format=torch.channels_last)
         dim = self.conv.repr_dim

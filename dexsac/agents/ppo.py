@@ -52,7 +52,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 from torch import nn
 
-from dexsac.agents.networks import ObservationEncoder
+from dexsac.agents.networks import ObservationEncoder, preset_filters, saved_filters
 
 
 @dataclass
@@ -102,8 +102,18 @@ class PPOConfig:
     """Initial log-std of the Gaussian policy (a learned, state-independent parameter)."""
     encoder: str = "compact"
     """Pixel encoder preset from networks.py: "compact" (CPUs), "paper" (the SAC paper's) or "drq" (GPUs)."""
+    encoder_filters: int | None = None
+    """Filters per conv layer; None: the preset's (compact 4, paper 4, drq 32), filled in when the config is made, so config.json records the count."""
     feature_dim: int = 50
     """Width of the encoder's Linear-LayerNorm-tanh projection; 0 feeds raw conv features."""
+
+    def __post_init__(self):
+        self.encoder_filters = preset_filters(self.encoder, self.encoder_filters)
+
+    @staticmethod
+    def read_saved(data: dict) -> dict:
+        """A config.json's settings as today's: what an older dexsac meant where it wrote less or None."""
+        return data | {"encoder_filters": saved_filters(data.get("encoder", "compact"), data.get("encoder_filters"))}
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -249,7 +259,7 @@ class ActorCritic(nn.Module):
 
     def __init__(self, observation_space: spaces.Space, action_dim: int, cfg: PPOConfig):
         super().__init__()
-        self.encoder = ObservationEncoder(observation_space, cfg.encoder, cfg.feature_dim)
+        self.encoder = ObservationEncoder(observation_space, cfg.encoder, cfg.feature_dim, cfg.encoder_filters)
         features = self.encoder.out_dim
         self.actor_mean = tanh_mlp(features, cfg.hidden_sizes, action_dim, out_std=0.01)
         self.actor_log_std = nn.Parameter(torch.full((action_dim,), float(cfg.init_log_std)))

@@ -20,14 +20,14 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import asdict, dataclass
-from typing import ClassVar, Literal
+from typing import Literal
 
 import numpy as np
 import torch
 from gymnasium import spaces
 from torch import nn
 
-from dexsac.agents.networks import Actor, ObservationEncoder, TwinQ, random_shift
+from dexsac.agents.networks import Actor, ObservationEncoder, TwinQ, preset_filters, random_shift, saved_filters
 from dexsac.replay import Batch
 
 
@@ -64,7 +64,7 @@ class SACConfig:
     encoder: Literal["compact", "paper", "drq"] = "compact"
     """Pixel encoder preset: "compact" (CPUs: the paper's scale, strided), "paper" (the SAC paper's), "drq" (GPUs)."""
     encoder_filters: int | None = None
-    """Filters per conv layer; None keeps the preset's (compact 8, paper 4, drq 32)."""
+    """Filters per conv layer; None: the preset's (compact 4, paper 4, drq 32), filled in when the config is made, so config.json records the count."""
     feature_dim: int = 50
     """Width of the encoder's Linear-LayerNorm-tanh projection (SAC-AE); 0 feeds raw conv features."""
     target_encoder: bool = False
@@ -78,8 +78,15 @@ class SACConfig:
     precision: Literal["fp32", "bf16"] = "fp32"
     """Compute precision: "bf16" runs encoder convs and hidden layers under bfloat16 autocast (faster on AVX512-BF16/AMX CPUs and GPUs); outputs, losses and weights stay float32."""
 
-    # What a config saved before a setting existed meant by its absence, where that is not today's default.
-    MISSING_MEANS: ClassVar[dict] = {"target_encoder": True}  # runs before Dec 13 2026 had a target encoder
+    def __post_init__(self):
+        self.encoder_filters = preset_filters(self.encoder, self.encoder_filters)
+
+    @staticmethod
+    def read_saved(data: dict) -> dict:
+        """A config.json's settings as today's: what an older dexsac meant where it wrote less or None."""
+        data = {"target_encoder": True, **data}  # written before 2026-12-13: the runs had a target encoder
+        data["encoder_filters"] = saved_filters(data.get("encoder", "compact"), data.get("encoder_filters"))
+        return data
 
     def to_dict(self) -> dict:
         return asdict(self)
