@@ -49,6 +49,7 @@ def main() -> None:
     parser.add_argument("--eval-every", type=int, default=2500)
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--precision", choices=["fp32", "bf16"], default="fp32", help="SACConfig.precision")
+    parser.add_argument("--encoder-filters", type=int, default=None, help="SACConfig.encoder_filters (default: the preset's)")
     parser.add_argument("--workers", type=int, default=None, help="runs at once (default: one per core)")
     parser.add_argument("--out", default=None, help="compare directory (default: runs/sac-learning-<obs>[-bf16])")
     parser.add_argument("--from", dest="existing", default=None, help="only print the SAC runs of this compare")
@@ -63,7 +64,7 @@ def main() -> None:
         workers=args.workers,
         out=args.out or f"runs/sac-learning-{args.obs}" + ("-bf16" if args.precision == "bf16" else ""),
     )
-    print_figures(load_results(run_compare(cfg, {"sac": SACConfig(precision=args.precision)})))
+    print_figures(load_results(run_compare(cfg, {"sac": SACConfig(precision=args.precision, encoder_filters=args.encoder_filters)})))
 
 
 if __name__ == "__main__":

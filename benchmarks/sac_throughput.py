@@ -3,8 +3,9 @@
 Each case builds its replay buffer, fills it with random transitions, warms up,
 then times a fixed number of `SAC.update(buffer.sample(...))` calls: sampling is
 part of the figure because it is part of every training step. The cases run in
-interleaved rounds; each pixel case prints its median rate and its median ratio to
-the state case's rate in the same round.
+interleaved rounds, each in a fresh process (as a training run has its own); each
+pixel case prints its median rate and its median ratio to the state case's rate in
+the same round.
 
     .venv/bin/python benchmarks/sac_throughput.py [--threads N] [--updates N] [--rounds N] [--device cpu|cuda]
         [--precisions fp32 bf16] [--cases NAME ...] [--train-steps 0]
@@ -40,6 +41,7 @@ CASES = {
     STATE: (spaces.Box(-np.inf, np.inf, (21,), np.float32), 1, {}),
     "pixels compact (32x32x3 + proprio 18)": (PIXELS_32, 1, {"encoder": "compact"}),
     "pixels compact, target encoder (SAC-AE)": (PIXELS_32, 1, {"encoder": "compact", "target_encoder": True}),
+    "pixels compact, 8 filters (its count until 2026-12-13)": (PIXELS_32, 1, {"encoder": "compact", "encoder_filters": 8}),
     "pixels paper (32x32x3 + proprio 18)": (PIXELS_32, 1, {"encoder": "paper"}),
     "pixels drq (84x84x9, 3 frames)": (spaces.Dict({"pixels": spaces.Box(0, 255, (84, 84, 9), np.uint8)}), 3, {"encoder": "drq"}),
 }
@@ -197,7 +199,9 @@ def main() -> None:
             space, frame_stack, settings = CASES[name]
             slow = settings.get("encoder") == "drq" and args.device == "cpu"
             for precision in args.precisions:
-                rates[name, precision].append(updates_per_second(
+                # A fresh process per case and round: one case's heap (drq's is large) does not shape the next.
+                rates[name, precision].append(_fresh_process(
+                    args.threads, True, updates_per_second,
                     space, frame_stack, settings, max(args.updates // 10, 5) if slow else args.updates,
                     max(args.warmup // 10, 2) if slow else args.warmup, args.device, args.batch_size, precision,
                 ))
