@@ -104,7 +104,7 @@ class MaxPool2x2(nn.Module):
 # Filters per conv layer of each preset (ObservationEncoder's `filters` None). The compact preset had 8
 # until 2026-12-13: configs saved before then record None for "the preset's" (see `saved_filters`).
 PRESET_FILTERS = {"compact": 4, "paper": 4, "drq": 32}
-_PRESET_FILTERS_WHEN_UNRECORDED = {"compact": 8, "paper": 4, "drq": 32}
+_PRESET_FILTERS_WHEN_UNRECORDED = PRESET_FILTERS | {"compact": 8}
 
 
 def preset_filters(encoder: str, filters: int | None) -> int | None:
