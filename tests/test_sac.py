@@ -17,6 +17,7 @@ from dexsac.agents.networks import (
     PaperEncoder,
     DrQEncoder,
     MaxPool2x2,
+    StridedConv2d,
     TwinQ,
     random_shift,
     tanh_gaussian_log_prob,
@@ -153,6 +154,25 @@ def test_fast_max_pool_equals_max_pool2d(side):
     x.requires_grad_(True)
     MaxPool2x2()(x).sum().backward()
     assert x.grad.sum() == 3 * 4 * (side // 2) ** 2  # one winner per window
+
+
+@pytest.mark.parametrize("filters, side", [(4, 16), (8, 17)])
+def test_strided_conv_gradients_are_nn_conv2d_s(filters, side):
+    """The compact encoder's conv takes its input gradient from another kernel: same values as nn.Conv2d's."""
+    torch.manual_seed(0)
+    fast = StridedConv2d(filters, filters, 3, stride=2, padding=1).to(memory_format=torch.channels_last)
+    plain = copy.deepcopy(fast)
+    plain.__class__ = torch.nn.Conv2d
+    x = torch.randn(5, filters, side, side).contiguous(memory_format=torch.channels_last)
+    grads = []
+    for conv in (fast, plain):
+        xi = x.clone().requires_grad_(True)
+        out = conv(xi)
+        (out * torch.linspace(-1, 1, out.numel()).view_as(out)).sum().backward()
+        grads.append((out.detach(), xi.grad, conv.weight.grad, conv.bias.grad))
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    assert grads[0][1].abs().sum() > 0
 
 
 def test_encoder_presets_output_sizes():

@@ -141,6 +141,49 @@ class PaperEncoder(nn.Module):
         return self.convs(x)
 
 
+class _ConvWithIm2colInputGrad(torch.autograd.Function):
+    """conv2d whose input gradient comes from ATen's im2col kernel; the weight gradient from oneDNN's."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, stride, padding):
+        ctx.save_for_backward(x, weight)
+        ctx.stride, ctx.padding = stride, padding
+        return F.conv2d(x, weight, bias, stride, padding)
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, weight = ctx.saved_tensors
+        grad_x = None
+        if ctx.needs_input_grad[0]:
+            grad_x = torch.ops.aten._slow_conv2d_backward.output_mask(
+                grad, x, weight, weight.shape[2:], ctx.stride, ctx.padding, [True, False, False]
+            )[0]
+        _, grad_w, grad_b = torch.ops.aten.convolution_backward(
+            grad, x, weight, [weight.shape[0]], ctx.stride, ctx.padding, [1, 1], False, [0, 0], 1,
+            [False, ctx.needs_input_grad[1], ctx.needs_input_grad[2]],
+        )
+        return grad_x, grad_w, grad_b, None, None
+
+
+class StridedConv2d(nn.Conv2d):
+    """nn.Conv2d, with a faster input gradient on CPU for the compact encoder's strided few-filter conv.
+
+    oneDNN computes that gradient (a transposed conv) 2.3x slower than ATen's im2col kernel
+    for 4-8 channels at stride 2 (1.8 against 0.75 ms per 256-image batch on one core; for the
+    paper's stride-1 conv and DrQ's 32 filters oneDNN is the faster, so they keep it). Same
+    values (float rounding aside); float32 CPU training only, otherwise exactly nn.Conv2d.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not (
+            x.requires_grad and x.device.type == "cpu" and x.dtype == torch.float32
+            and self.groups == 1 and self.dilation == (1, 1) and self.padding_mode == "zeros"
+            and not torch.is_autocast_enabled("cpu")
+        ):
+            return super().forward(x)
+        return _ConvWithIm2colInputGrad.apply(x, self.weight, self.bias, self.stride, self.padding)
+
+
 class CompactEncoder(nn.Module):
     """The CPU preset: the paper's scale (32x32 images, two 3x3 convs, a few filters) without pooling.
 
@@ -157,7 +200,7 @@ class CompactEncoder(nn.Module):
         self.convs = nn.Sequential(
             nn.Conv2d(in_channels, filters, 3, stride=2, padding=1),
             nn.ReLU(),
-            nn.Conv2d(filters, filters, 3, stride=2, padding=1),
+            StridedConv2d(filters, filters, 3, stride=2, padding=1),
             nn.ReLU(),
             nn.Flatten(),
         )
