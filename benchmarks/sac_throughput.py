@@ -1,14 +1,15 @@
 """SAC gradient updates per second on this machine, from state and from pixels (each encoder preset).
 
 Each case builds its replay buffer, fills it with random transitions, warms up,
-then times a fixed number of `SAC.update(buffer.sample(...))` calls: sampling is
-part of the figure because it is part of every training step. The cases run in
-interleaved rounds, each in a fresh process (as a training run has its own); each
-pixel case prints its median rate and its median ratio to the state case's rate in
-the same round.
+then times `SAC.update(buffer.sample(...))` calls: sampling is part of the figure
+because it is part of every training step. Each pixel case runs in a fresh process
+(as a training run has its own) beside the state case, in alternating blocks of
+updates, and prints its median rate and its ratio to the state case's: the median
+over blocks of its rate over the state rate in the blocks beside it. The host's
+speed drifts by 15% within a minute; the ratio of neighbouring blocks hardly does.
 
     .venv/bin/python benchmarks/sac_throughput.py [--threads N] [--updates N] [--rounds N] [--device cpu|cuda]
-        [--precisions fp32 bf16] [--cases NAME ...] [--train-steps 0]
+        [--precisions fp32 bf16] [--cases NAME ...] [--blocks N] [--train-steps 0]
 
 Then the whole training loop (env step, replay, one update per step) of dexsac's SAC
 and of Stable-Baselines3's SAC (same 256x256 networks, batch 256) on the valve env,
@@ -57,24 +58,51 @@ def filled_buffer(space: spaces.Space, frame_stack: int, size: int, rng: np.rand
     return buffer
 
 
-def updates_per_second(
-    space: spaces.Space, frame_stack: int, settings: dict, updates: int, warmup: int, device: str, batch_size: int,
-    precision: str = "fp32",
-) -> float:
-    rng = np.random.default_rng(0)
-    buffer = filled_buffer(space, frame_stack, 2_000, rng)
-    config = SACConfig(**settings, batch_size=batch_size, precision=precision)
-    agent = SAC(space, ACTIONS, config, device=device)
-    for _ in range(warmup):
-        agent.update(buffer.sample(batch_size, rng))
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-    start = time.perf_counter()
-    for _ in range(updates):
-        agent.update(buffer.sample(batch_size, rng))
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-    return updates / (time.perf_counter() - start)
+class _Timed:
+    """An agent and its replay buffer, timing `SAC.update(buffer.sample(...))` calls."""
+
+    def __init__(self, space, frame_stack, settings, device, batch_size, precision):
+        self.rng = np.random.default_rng(0)
+        self.buffer = filled_buffer(space, frame_stack, 2_000, self.rng)
+        self.agent = SAC(space, ACTIONS, SACConfig(**settings, batch_size=batch_size, precision=precision), device=device)
+        self.device, self.batch_size = device, batch_size
+
+    def seconds(self, updates: int) -> float:
+        start = time.perf_counter()
+        for _ in range(updates):
+            self.agent.update(self.buffer.sample(self.batch_size, self.rng))
+        if self.device.startswith("cuda"):
+            torch.cuda.synchronize()
+        return time.perf_counter() - start
+
+
+def paired_updates_per_second(
+    case: tuple, updates: int, warmup: int, device: str, batch_size: int, precision: str, blocks: int,
+    state_updates: int,
+) -> tuple[float, float | None, float | None]:
+    """(state rate, case rate, ratio) from one process that alternates blocks of state and `case` updates.
+
+    The ratio is the median over blocks of the case's rate over the state rate in the blocks
+    beside it: the host's speed drifts by 15% within a minute, a ratio of neighbouring blocks does not.
+    `case` None: state alone.
+    """
+    state_space, _, _ = CASES[STATE]
+    runners = [_Timed(state_space, 1, {}, device, batch_size, precision)]
+    if case is not None:
+        runners.append(_Timed(*case, device, batch_size, precision))
+    per_block = [max(state_updates // blocks, 1), max(updates // blocks, 1)]
+    for runner in runners:
+        runner.seconds(warmup)
+    times = [[] for _ in runners]
+    for block in range(blocks):
+        order = list(enumerate(runners)) if block % 2 == 0 else list(enumerate(runners))[::-1]  # ABBA: no order bias
+        for i, runner in order:
+            times[i].append(runner.seconds(per_block[i]))
+    rates = [per_block[i] * blocks / sum(t) for i, t in enumerate(times)]
+    if case is None:
+        return rates[0], None, None
+    ratio = float(np.median([(per_block[1] / c) / (per_block[0] / s) for s, c in zip(*times)]))
+    return rates[0], rates[1], ratio
 
 
 def training_steps_per_second(env_id: str, learning_starts: int, steps: int, precision: str = "fp32") -> float:
@@ -175,6 +203,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--updates", type=int, default=200, help="timed updates per case and round (drq: a tenth)")
     parser.add_argument("--warmup", type=int, default=20)
+    parser.add_argument("--blocks", type=int, default=8, help="alternating blocks of state and case updates per process")
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--cases", nargs="*", default=list(CASES), help="subset of case names")
@@ -192,25 +221,34 @@ def main() -> None:
         f"machine: {platform.machine()} {os.cpu_count()} cpus, torch {torch.__version__}, "
         f"threads {torch.get_num_threads()}, device {args.device}, batch {args.batch_size}"
     )
-    # Interleaved rounds, medians: this host's speed drifts between minutes, a ratio within a round does not.
-    rates: dict[tuple[str, str], list[float]] = {(name, p): [] for name in args.cases for p in args.precisions}
-    for _ in range(args.rounds):
-        for name in args.cases:
-            space, frame_stack, settings = CASES[name]
-            slow = settings.get("encoder") == "drq" and args.device == "cpu"
+    # Each case runs in a fresh process (one case's heap, drq's is large, does not shape the next), beside
+    # the state case in alternating blocks; rounds of the cases, medians over them.
+    state_rates: dict[str, list[float]] = {p: [] for p in args.precisions}
+    rates: dict[tuple[str, str], list[float]] = {}
+    ratios: dict[tuple[str, str], list[float]] = {}
+    # `--cases` with no names: no update cases (the training-loop comparison alone); state alone: None.
+    paired = [name for name in args.cases if name != STATE] or ([None] if STATE in args.cases else [])
+    for _ in range(args.rounds if paired else 0):
+        for name in paired:
+            case = CASES[name] if name else None
+            slow = case is not None and case[2].get("encoder") == "drq" and args.device == "cpu"
             for precision in args.precisions:
-                # A fresh process per case and round: one case's heap (drq's is large) does not shape the next.
-                rates[name, precision].append(_fresh_process(
-                    args.threads, True, updates_per_second,
-                    space, frame_stack, settings, max(args.updates // 10, 5) if slow else args.updates,
+                state_rate, rate, ratio = _fresh_process(
+                    args.threads, True, paired_updates_per_second, case,
+                    max(args.updates // 10, args.blocks) if slow else args.updates,
                     max(args.warmup // 10, 2) if slow else args.warmup, args.device, args.batch_size, precision,
-                ))
+                    args.blocks, args.updates // 10 if slow else args.updates,
+                )
+                state_rates[precision].append(state_rate)
+                if name:
+                    rates.setdefault((name, precision), []).append(rate)
+                    ratios.setdefault((name, precision), []).append(ratio)
+    for precision, rate in state_rates.items() if paired else ():
+        print(f"{STATE + ', ' + precision:52s} {np.median(rate):8.1f} updates/s (median of {len(rate)} processes)")
     for (name, precision), rate in rates.items():
-        line = f"{name + ', ' + precision:52s} {np.median(rate):8.1f} updates/s (median of {len(rate)})"
-        if name != STATE and (STATE, precision) in rates:
-            ratio = np.median(np.array(rate) / np.array(rates[STATE, precision]))  # per round, then the median
-            line += f"  {ratio:.2f}x state"
-        print(line)
+        ratio = np.median(ratios[name, precision])
+        print(f"{name + ', ' + precision:52s} {np.median(rate):8.1f} updates/s (median of {len(rate)})  {ratio:.2f}x state"
+              f"  (per round {' '.join(f'{r:.2f}' for r in ratios[name, precision])})")
     if args.train_steps:
         compare_with_sb3(args.env, 1000, args.train_steps, args.rounds, args.precisions, args.sb3_tuned_malloc)
 
