@@ -77,7 +77,7 @@ class _Timed:
 
 
 def paired_updates_per_second(
-    case: tuple, updates: int, warmup: int, device: str, batch_size: int, precision: str, blocks: int,
+    case: tuple | None, updates: int, warmup: int, device: str, batch_size: int, precision: str, blocks: int,
     state_updates: int,
 ) -> tuple[float, float | None, float | None]:
     """(state rate, case rate, ratio) from one process that alternates blocks of state and `case` updates.

@@ -173,6 +173,8 @@ def test_strided_conv_gradients_are_nn_conv2d_s(filters, side):
     for a, b in zip(*grads):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
     assert grads[0][1].abs().sum() > 0
+    # The other kernel did run (this torch has it): a test of nn.Conv2d against itself would pass too.
+    assert type(fast(x.clone().requires_grad_(True)).grad_fn).__name__ == "_ConvWithIm2colInputGradBackward"
 
 
 def test_encoder_presets_output_sizes():

@@ -141,6 +141,10 @@ class PaperEncoder(nn.Module):
         return self.convs(x)
 
 
+# ATen's im2col conv backward: a private op (torch 2.x); without it StridedConv2d is nn.Conv2d.
+_IM2COL_CONV_BACKWARD = getattr(getattr(torch.ops.aten, "_slow_conv2d_backward", None), "output_mask", None)
+
+
 class _ConvWithIm2colInputGrad(torch.autograd.Function):
     """conv2d whose input gradient comes from ATen's im2col kernel; the weight gradient from oneDNN's."""
 
@@ -155,7 +159,7 @@ class _ConvWithIm2colInputGrad(torch.autograd.Function):
         x, weight = ctx.saved_tensors
         grad_x = None
         if ctx.needs_input_grad[0]:
-            grad_x = torch.ops.aten._slow_conv2d_backward.output_mask(
+            grad_x = _IM2COL_CONV_BACKWARD(
                 grad, x, weight, weight.shape[2:], ctx.stride, ctx.padding, [True, False, False]
             )[0]
         _, grad_w, grad_b = torch.ops.aten.convolution_backward(
@@ -176,8 +180,9 @@ class StridedConv2d(nn.Conv2d):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not (
-            x.requires_grad and x.device.type == "cpu" and x.dtype == torch.float32
+            _IM2COL_CONV_BACKWARD is not None and x.requires_grad and x.device.type == "cpu" and x.dtype == torch.float32
             and self.groups == 1 and self.dilation == (1, 1) and self.padding_mode == "zeros"
+            and not isinstance(self.padding, str)  # "same"/"valid": F.conv2d's, not the im2col kernel's
             and not torch.is_autocast_enabled("cpu")
         ):
             return super().forward(x)
