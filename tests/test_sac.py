@@ -17,6 +17,7 @@ from dexsac.agents.networks import (
     PaperEncoder,
     DrQEncoder,
     MaxPool2x2,
+    ObservationEncoder,
     StridedConv2d,
     TwinQ,
     random_shift,
@@ -175,6 +176,23 @@ def test_strided_conv_gradients_are_nn_conv2d_s(filters, side):
     assert grads[0][1].abs().sum() > 0
     # The other kernel did run (this torch has it): a test of nn.Conv2d against itself would pass too.
     assert type(fast(x.clone().requires_grad_(True)).grad_fn).__name__ == "_ConvWithIm2colInputGradBackward"
+
+
+def test_compact_encoder_gradients_are_those_of_nn_conv2d_layers():
+    """In the encoder, as training calls it (channels-last uint8 pixels, flatten, projection), not just alone."""
+    torch.manual_seed(0)
+    encoder = ObservationEncoder(pixel_space(proprio=True, side=32), "compact", feature_dim=16)
+    plain = copy.deepcopy(encoder)
+    for module in plain.modules():
+        if isinstance(module, StridedConv2d):
+            module.__class__ = torch.nn.Conv2d
+    # The replay buffer's layout: H x W x C frames seen as (B, C, H, W).
+    obs = {"pixels": torch.randint(0, 256, (8, 32, 32, 3), dtype=torch.uint8).permute(0, 3, 1, 2), "proprio": torch.randn(8, 4)}
+    weights = torch.randn(8, encoder.out_dim)
+    for e in (encoder, plain):
+        (e(obs) * weights).sum().backward()
+    for a, b in zip(encoder.parameters(), plain.parameters()):
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-5, atol=1e-5)
 
 
 def test_encoder_presets_output_sizes():
