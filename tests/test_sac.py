@@ -157,13 +157,21 @@ def test_fast_max_pool_equals_max_pool2d(side):
     assert x.grad.sum() == 3 * 4 * (side // 2) ** 2  # one winner per window
 
 
+def with_nn_conv2d(module: torch.nn.Module) -> torch.nn.Module:
+    """A copy of `module` whose StridedConv2d layers are plain nn.Conv2d (same weights)."""
+    plain = copy.deepcopy(module)
+    for layer in plain.modules():
+        if isinstance(layer, StridedConv2d):
+            layer.__class__ = torch.nn.Conv2d
+    return plain
+
+
 @pytest.mark.parametrize("filters, side", [(4, 16), (8, 17)])
 def test_strided_conv_gradients_are_nn_conv2d_s(filters, side):
     """The compact encoder's conv takes its input gradient from another kernel: same values as nn.Conv2d's."""
     torch.manual_seed(0)
     fast = StridedConv2d(filters, filters, 3, stride=2, padding=1).to(memory_format=torch.channels_last)
-    plain = copy.deepcopy(fast)
-    plain.__class__ = torch.nn.Conv2d
+    plain = with_nn_conv2d(fast)
     x = torch.randn(5, filters, side, side).contiguous(memory_format=torch.channels_last)
     grads = []
     for conv in (fast, plain):
@@ -182,10 +190,7 @@ def test_compact_encoder_gradients_are_those_of_nn_conv2d_layers():
     """In the encoder, as training calls it (channels-last uint8 pixels, flatten, projection), not just alone."""
     torch.manual_seed(0)
     encoder = ObservationEncoder(pixel_space(proprio=True, side=32), "compact", feature_dim=16)
-    plain = copy.deepcopy(encoder)
-    for module in plain.modules():
-        if isinstance(module, StridedConv2d):
-            module.__class__ = torch.nn.Conv2d
+    plain = with_nn_conv2d(encoder)
     # The replay buffer's layout: H x W x C frames seen as (B, C, H, W).
     obs = {"pixels": torch.randint(0, 256, (8, 32, 32, 3), dtype=torch.uint8).permute(0, 3, 1, 2), "proprio": torch.randn(8, 4)}
     weights = torch.randn(8, encoder.out_dim)
