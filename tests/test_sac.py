@@ -10,6 +10,7 @@ import pytest
 import torch
 from gymnasium import spaces
 from torch import distributions as D
+from torch import nn
 
 from dexsac.agents.networks import (
     Actor,
@@ -84,15 +85,36 @@ def test_actor_samples_in_bounds_with_clamped_log_std():
     assert action.abs().max() <= 1.0 and torch.isfinite(log_prob).all() and log_prob.shape == (64,)
 
 
-def test_twin_q_equals_two_separate_mlps():
-    q = TwinQ(7, (8, 6))
-    x, a = torch.randn(5, 4), torch.randn(5, 3)
+def test_twin_q_equals_two_separate_mlps_in_values_and_gradients():
+    q = TwinQ(7, (8, 6, 5))
+    x, a = torch.randn(5, 4), torch.randn(5, 3, requires_grad=True)
+    upstream = torch.randn(2, 5)  # a different gradient per critic and row
     out = q(x, a)
-    xa = torch.cat([x, a], 1)
+    assert out.shape == (2, 5)
+    (out * upstream).sum().backward()
+    # Each critic's layers as (in, out) weights and biases, read from the fused parameters and their grads.
+    weights = [q.w0.view(7, 2, 8).transpose(0, 1), *q.weights]
+    biases = [q.b0.view(2, 1, 8), *q.biases]
+    weight_grads = [q.w0.grad.view(7, 2, 8).transpose(0, 1), *(w.grad for w in q.weights)]
+    bias_grads = [q.b0.grad.view(2, 1, 8), *(b.grad for b in q.biases)]
+    a_ref = a.detach().clone().requires_grad_(True)
     for i in range(2):
-        h = torch.relu(xa @ q.w0[:, i * 8 : (i + 1) * 8] + q.b0[i * 8 : (i + 1) * 8])
-        h = torch.relu(h @ q.weights[0][i] + q.biases[0][i])
-        torch.testing.assert_close(out[i], (h @ q.weights[1][i] + q.biases[1][i]).squeeze(-1))
+        # The same critic as nn.Linear layers (which store weights transposed), from copies of its parameters.
+        linears = []
+        for w, b in zip(weights, biases):
+            linear = nn.Linear(*w.shape[1:])
+            with torch.no_grad():
+                linear.weight.copy_(w[i].T)
+                linear.bias.copy_(b[i, 0])
+            linears.append(linear)
+        reference = nn.Sequential(*[m for linear in linears[:-1] for m in (linear, nn.ReLU())], linears[-1])
+        want = reference(torch.cat([x, a_ref], 1)).squeeze(-1)
+        torch.testing.assert_close(out[i], want)
+        (want * upstream[i]).sum().backward()  # a_ref.grad sums over both critics, as a.grad does
+        for linear, w_grad, b_grad in zip(linears, weight_grads, bias_grads):
+            torch.testing.assert_close(w_grad[i], linear.weight.grad.T)
+            torch.testing.assert_close(b_grad[i, 0], linear.bias.grad)
+    torch.testing.assert_close(a.grad, a_ref.grad)
     assert not torch.allclose(out[0], out[1])  # independently initialised
 
 

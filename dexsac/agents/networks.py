@@ -350,11 +350,14 @@ class Actor(nn.Module):
 class TwinQ(nn.Module):
     """`num_q` Q-networks evaluated together: one matmul per layer for all of them.
 
-    The first layer's input is shared, so its weights are concatenated into one
-    (in, num_q * width) matrix; deeper layers are batched with torch.baddbmm over
-    stacked (num_q, in, out) weights. Each network is initialised like nn.Linear.
-    Returns Q-values of shape (num_q, B). `bf16`: hidden layers under bfloat16 autocast
-    (see `hidden_autocast`); the output layer, so the Q-values, is float32.
+    Hidden layers are batched with torch.baddbmm over stacked (num_q, in, out) weights,
+    activations kept as (num_q, B, width). The first layer's weights are stored as one
+    (in, num_q * width) matrix and read as (num_q, in, width) through a view; the output
+    layer is a dot product per row (multiply and sum), not a batched matrix-vector
+    product, whose CPU kernels (forward and both gradients) took 5-15x longer here.
+    Each network is initialised like nn.Linear. Returns Q-values of shape (num_q, B).
+    `bf16`: hidden layers under bfloat16 autocast (see `hidden_autocast`); the output
+    layer, so the Q-values, is float32.
     """
 
     def __init__(self, in_dim: int, hidden: Sequence[int] = (256, 256), num_q: int = 2, bf16: bool = False):
@@ -386,11 +389,12 @@ class TwinQ(nn.Module):
 
     def forward(self, features: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         x = torch.cat([features, action], dim=-1)
-        batch = x.shape[0]
+        (batch, in_dim), num_q, width = x.shape, self.num_q, self.width0
         *hidden, (w_out, b_out) = zip(self.weights, self.biases)
+        w0 = self.w0.view(in_dim, num_q, width).transpose(0, 1)  # (num_q, in, width), a view
         with hidden_autocast(x.device, self.bf16):
-            h = torch.addmm(self.b0, x, self.w0).relu_()  # (B, num_q * width)
-            h = h.view(batch, self.num_q, self.width0).transpose(0, 1)  # (num_q, B, width)
+            # (num_q, B, width) from the start: no transposing copy of activations, nor of their gradients.
+            h = torch.baddbmm(self.b0.view(num_q, 1, width), x.expand(num_q, batch, in_dim), w0).relu_()
             for w, b in hidden:
                 h = torch.baddbmm(b, h, w).relu_()
-        return torch.baddbmm(b_out, h.float(), w_out).squeeze(-1)
+        return (h.float() * w_out.transpose(1, 2)).sum(-1) + b_out.view(num_q, 1)
