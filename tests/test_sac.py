@@ -81,8 +81,38 @@ def test_actor_samples_in_bounds_with_clamped_log_std():
         actor.net[-1].bias.fill_(100.0)  # push mean and log-std far out
     mean, log_std = actor(torch.randn(64, 5))
     assert log_std.max() <= 2.0 and log_std.min() >= -5.0
+    torch.testing.assert_close(log_std, torch.full_like(log_std, 2.0))  # saturated at LOG_STD_MAX
+    with torch.no_grad():
+        actor.net[-1].bias.fill_(-100.0)
+    torch.testing.assert_close(actor(torch.randn(64, 5))[1], torch.full_like(log_std, -5.0))  # and at LOG_STD_MIN
+    with torch.no_grad():
+        actor.net[-1].bias.fill_(100.0)
     action, log_prob = actor.sample(torch.randn(64, 5))
     assert action.abs().max() <= 1.0 and torch.isfinite(log_prob).all() and log_prob.shape == (64,)
+
+
+def test_actor_sample_log_prob_is_tanh_gaussian_log_prob_in_values_and_gradients():
+    # sample() writes the log-probability with the noise it drew; with the same noise, the formula
+    # on (pre_tanh, mean, log_std) and the change-of-variables reference give the same values and gradients.
+    actor = Actor(5, 3, (16,))
+    features = torch.randn(64, 5)
+    torch.manual_seed(7)
+    action, log_prob = actor.sample(features)
+    got = torch.autograd.grad((log_prob + action.sum(-1) * 0.3).sum(), list(actor.parameters()))
+
+    torch.manual_seed(7)
+    mean, log_std = actor(features)
+    pre_tanh = mean + log_std.exp() * torch.randn_like(mean)
+    want_log_prob = tanh_gaussian_log_prob(pre_tanh, mean, log_std)
+    torch.testing.assert_close(action, torch.tanh(pre_tanh))
+    torch.testing.assert_close(log_prob, want_log_prob)
+    reference = D.TransformedDistribution(
+        D.Independent(D.Normal(mean, log_std.exp()), 1), [D.TanhTransform(cache_size=1)]
+    ).log_prob(torch.tanh(pre_tanh))
+    torch.testing.assert_close(log_prob, reference)
+    want = torch.autograd.grad((want_log_prob + torch.tanh(pre_tanh).sum(-1) * 0.3).sum(), list(actor.parameters()))
+    for g, w in zip(got, want):
+        torch.testing.assert_close(g, w)
 
 
 def test_twin_q_equals_two_separate_mlps_in_values_and_gradients():
@@ -247,6 +277,7 @@ def test_soft_update():
     soft_update(target, source, 1.0)
     for t, s in zip(target.parameters(), source.parameters()):
         torch.testing.assert_close(t, s)
+    soft_update(torch.nn.ReLU(), torch.nn.ReLU(), 0.5)  # nothing to average: no error
 
 
 # ----------------------------------------------------------------------------- agent
@@ -261,6 +292,14 @@ def test_alpha_moves_toward_target_entropy():
         agent.update_alpha(agent.target_entropy - 1.0)  # too deterministic: raise it
     assert agent.alpha.item() > start
     assert agent.target_entropy == -3.0
+    # The gradient set by hand is autograd's of J = log alpha (H - H_target): the same Adam step.
+    log_alpha = agent.log_alpha.detach().clone().requires_grad_(True)
+    reference = torch.optim.Adam([log_alpha], lr=agent.config.lr)
+    reference.load_state_dict(copy.deepcopy(agent.alpha_optimizer.state_dict()))  # its own step count
+    (log_alpha * (0.5 - agent.target_entropy)).backward()
+    reference.step()
+    agent.update_alpha(0.5)
+    torch.testing.assert_close(agent.log_alpha.detach(), log_alpha.detach())
 
 
 @pytest.mark.parametrize("proprio", [False, True])

@@ -18,6 +18,7 @@ from torch import nn
 LOG_STD_MIN = -5.0
 LOG_STD_MAX = 2.0
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+_HALF_LOG_STD_RANGE = 0.5 * (LOG_STD_MAX - LOG_STD_MIN)
 
 
 def mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> nn.Sequential:
@@ -330,15 +331,26 @@ class Actor(nn.Module):
             for layer in hidden:
                 h = layer(h)
         mean, raw_log_std = output(h.float()).chunk(2, dim=-1)
-        # tanh keeps gradients alive at the bounds, where a hard clamp would zero them.
-        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(raw_log_std) + 1.0)
+        # LOG_STD_MIN + (LOG_STD_MAX - LOG_STD_MIN) (tanh + 1) / 2: tanh keeps gradients alive at the
+        # bounds, where a hard clamp would zero them.
+        log_std = (torch.tanh(raw_log_std) * _HALF_LOG_STD_RANGE).add_(LOG_STD_MIN + _HALF_LOG_STD_RANGE)
         return mean, log_std
 
     def sample(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """A reparameterised action in (-1, 1) and its log-probability."""
+        """A reparameterised action in (-1, 1) and its log-probability.
+
+        The log-probability is `tanh_gaussian_log_prob(pre_tanh, mean, log_std)`, written with the
+        noise: (pre_tanh - mean) / std is the noise drawn, so the Gaussian term is -noise^2 / 2 - log_std
+        - log(2 pi) / 2, and its part in pre_tanh carries no gradient (its derivative through the
+        reparameterisation is zero). The same values and gradients, to rounding, in half the
+        operations: a state update runs a few hundred small tensor ops, each costing microseconds.
+        """
         mean, log_std = self(features)
-        pre_tanh = mean + log_std.exp() * torch.randn_like(mean)
-        return torch.tanh(pre_tanh), tanh_gaussian_log_prob(pre_tanh, mean, log_std)
+        noise = torch.randn_like(mean)
+        pre_tanh = torch.addcmul(mean, log_std.exp(), noise)
+        # Per dimension: Gaussian term minus log|d tanh/du| = 2 (log 2 - u - softplus(-2u)), constants apart.
+        per_dim = (pre_tanh + F.softplus(-2.0 * pre_tanh)).mul_(2.0) - log_std - noise.square().mul_(0.5)
+        return torch.tanh(pre_tanh), per_dim.sum(-1).sub_(mean.shape[-1] * (_HALF_LOG_2PI + 2.0 * math.log(2.0)))
 
     def deterministic(self, features: torch.Tensor) -> torch.Tensor:
         return torch.tanh(self(features)[0])

@@ -95,8 +95,9 @@ class SACConfig:
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
     """Polyak averaging in place: target <- (1 - tau) target + tau source (buffers copied)."""
     with torch.no_grad():
-        for t, s in zip(target.parameters(), source.parameters()):
-            t.lerp_(s, tau)
+        targets, sources = list(target.parameters()), list(source.parameters())
+        if targets:  # one op for all of them (a foreach op refuses an empty list)
+            torch._foreach_lerp_(targets, sources, tau)
         for t, s in zip(target.buffers(), source.buffers()):
             t.copy_(s)
 
@@ -242,13 +243,13 @@ class SAC:
 
     def update_alpha(self, entropy: float) -> dict[str, float]:
         """Temperature step: alpha falls while the policy's entropy is above the target, rises below it."""
-        # J(alpha) = E[-log alpha (log pi + H_target)] = log alpha (H - H_target), with H = -E[log pi].
-        alpha_loss = self.log_alpha * (entropy - self.target_entropy)
-
-        self.alpha_optimizer.zero_grad(set_to_none=True)
-        alpha_loss.backward()
+        # J(alpha) = E[-log alpha (log pi + H_target)] = log alpha (H - H_target), with H = -E[log pi]:
+        # its gradient in log alpha is H - H_target, set directly rather than through autograd.
+        gap = entropy - self.target_entropy
+        alpha_loss = self.log_alpha.item() * gap
+        self.log_alpha.grad = torch.full_like(self.log_alpha, gap)
         self.alpha_optimizer.step()
-        return {"alpha_loss": alpha_loss.item(), "alpha": self.alpha.item()}
+        return {"alpha_loss": alpha_loss, "alpha": self.alpha.item()}
 
     # ------------------------------------------------------------------ checkpoints
 
