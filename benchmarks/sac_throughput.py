@@ -169,22 +169,31 @@ def compare_with_sb3(
 ) -> None:
     """Training steps/s of ours (per precision) and SB3's on `env_id`, interleaved rounds, medians, ratios.
 
-    Every run gets a fresh process. Ours tunes malloc (`dexsac train` does); SB3 runs with glibc's
-    malloc as it ships, or with ours given `sb3_tuned_malloc`.
+    Every run gets a fresh process. Odd rounds run in the reverse order of even ones (ours, then
+    SB3; SB3, then ours), so that a drift of the host's speed within a round does not favour either
+    side. Ours tunes malloc (`dexsac train` does); SB3 runs with glibc's malloc as it ships, or with
+    ours given `sb3_tuned_malloc`.
     """
     threads = torch.get_num_threads()
     ours: dict[str, list[float]] = {p: [] for p in precisions}
     theirs: list[float] = []
-    for _ in range(rounds):
-        for precision in precisions:
-            ours[precision].append(
-                _fresh_process(threads, True, training_steps_per_second, env_id, learning_starts, steps, precision)
-            )
-        sb3 = _fresh_process(threads, sb3_tuned_malloc, sb3_training_steps_per_second, env_id, learning_starts, steps)
-        if sb3 is None:
-            print("SB3 not installed (make bench installs it): no comparison")
+    for round_ in range(rounds):
+        runs = [*precisions, "sb3"]
+        for run in runs if round_ % 2 == 0 else runs[::-1]:
+            if run == "sb3":
+                rate = _fresh_process(
+                    threads, sb3_tuned_malloc, sb3_training_steps_per_second, env_id, learning_starts, steps
+                )
+                if rate is None:
+                    print("SB3 not installed (make bench installs it): no comparison")
+                    break
+                theirs.append(rate)
+            else:
+                ours[run].append(
+                    _fresh_process(threads, True, training_steps_per_second, env_id, learning_starts, steps, run)
+                )
+        if len(theirs) <= round_:
             break
-        theirs.append(sb3)
     for precision, rates in ours.items():
         name = f"dexsac SAC {precision} training, {env_id}"
         print(f"{name:46s} {np.median(rates):8.1f} env steps/s (median of {len(rates)})")
@@ -194,9 +203,9 @@ def compare_with_sb3(
         print(f"{name:46s} {np.median(theirs):8.1f} env steps/s (median of {len(theirs)})")
         for precision, rates in ours.items():
             # Per round, then the median: the host drifts between rounds.
-            ratio = np.median(np.array(rates[: len(theirs)]) / np.array(theirs))
-            print(f"ratio dexsac {precision} / SB3: {ratio:.2f}")
-
+            per_round = np.array(rates[: len(theirs)]) / np.array(theirs)
+            print(f"ratio dexsac {precision} / SB3: {np.median(per_round):.2f}"
+                  f"  (per round {' '.join(f'{r:.2f}' for r in per_round)})")
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
