@@ -207,6 +207,7 @@ def compare_with_sb3(
             print(f"ratio dexsac {precision} / SB3: {np.median(per_round):.2f}"
                   f"  (per round {' '.join(f'{r:.2f}' for r in per_round)})")
 
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
