@@ -26,7 +26,8 @@ from dexsac.observations import batch_of_one
 from dexsac.replay import Batch, ReplayBuffer
 
 ACTIONS = spaces.Box(-1.0, 1.0, (3,), np.float32)
-SMALL = dict(hidden_sizes=(32, 32), batch_size=16, feature_dim=16)
+# The SAC paper's update (target critics, actor every critic step), small: the tests of its parts use it.
+SMALL = dict(hidden_sizes=(32, 32), batch_size=16, feature_dim=16, crossq=False, actor_update_every=1)
 
 
 def pixel_space(proprio: bool, side: int = 16, channels: int = 3) -> spaces.Dict:
@@ -241,6 +242,17 @@ def test_twin_q_with_batch_renorm_equals_two_mlps_with_batch_norm():
 
 
 CROSSQ = dict(SMALL, crossq=True, adam_beta1=0.5, actor_update_every=3, lr=1e-3)
+
+
+@pytest.mark.parametrize("pixels", [False, True])
+def test_crossq_actor_norm_default_is_on_from_state_and_off_from_pixels(pixels):
+    space = pixel_space(True) if pixels else spaces.Box(-1, 1, (4,), np.float32)
+    default = SAC(space, ACTIONS, SACConfig(**CROSSQ))
+    assert SACConfig().crossq_actor_norm is None and len(default._critic_norms) == 3
+    assert len(default._actor_norms) == (0 if pixels else 3)
+    for setting in (False, True):  # an explicit setting wins over the default either way
+        agent = SAC(space, ACTIONS, SACConfig(**CROSSQ, crossq_actor_norm=setting))
+        assert len(agent._actor_norms) == (3 if setting else 0)
 
 
 def test_crossq_critic_loss_is_the_joint_pass_with_the_detached_next_half():

@@ -50,10 +50,11 @@ from dexsac.replay import Batch, ReplayBuffer
 
 @dataclass
 class SACConfig:
-    """SAC hyperparameters; defaults are the SAC paper's (table 1) unless noted."""
+    """SAC hyperparameters. Defaults: CrossQ critics with n-step returns at half an update per env step,
+    chosen on 5-seed time-to-solve on the valve (BENCHMARKS.md); the paper's (table 1) are noted beside."""
 
-    lr: float = 3e-4
-    """Adam learning rate of actor, critics (and encoder) and temperature."""
+    lr: float = 1e-3
+    """Adam learning rate of actor, critics (and encoder) and temperature (CrossQ's; the SAC paper's is 3e-4)."""
     batch_size: int = 256
     """Transitions per gradient step."""
     hidden_sizes: tuple[int, ...] = (256, 256)
@@ -64,18 +65,18 @@ class SACConfig:
     """Polyak rate of the target critics."""
     buffer_size: int = 1_000_000
     """Replay buffer capacity, in transitions (at most the run's steps are allocated)."""
-    learning_starts: int = 5_000
-    """Env steps of uniformly random actions before the first update."""
-    updates_per_step: float = 1.0
-    """Gradient steps per env step once learning has started (0.5: one every other step)."""
+    learning_starts: int = 100
+    """Env steps of uniformly random actions before the first update (the paper: 5000)."""
+    updates_per_step: float = 0.5
+    """Gradient steps per env step once learning has started (0.5: one every other step; the paper: 1)."""
     init_alpha: float = 1.0
     """Initial entropy temperature."""
     autotune_alpha: bool = True
     """Learn alpha towards `target_entropy`; False keeps it at `init_alpha`."""
     target_entropy: float | None = None
     """Entropy target of the policy; None means -dim(A)."""
-    actor_update_every: int = 1
-    """Update actor and alpha every N critic updates (DrQ/SAC-AE use 2)."""
+    actor_update_every: int = 3
+    """Update actor and alpha every N critic updates (CrossQ 3, DrQ/SAC-AE 2, the SAC paper 1)."""
     target_update_every: int = 1
     """Polyak-update the targets every N critic updates (SAC-AE uses 2)."""
     encoder: Literal["compact", "paper", "drq"] = "compact"
@@ -94,17 +95,17 @@ class SACConfig:
     """Maximum shift, in pixels, of the augmentation."""
     precision: Literal["fp32", "bf16"] = "fp32"
     """Compute precision: "bf16" runs encoder convs and hidden layers under bfloat16 autocast (faster on AVX512-BF16/AMX CPUs and GPUs); outputs, losses and weights stay float32."""
-    crossq: bool = False
+    crossq: bool = True
     """CrossQ (Bhatt et al., ICLR 2024): BatchRenorm in the critics (and, with `crossq_actor_norm`, the actor), no target critics, one joint critic pass over [(s, a); (s', a')] so the batch statistics cover both halves, the s' half's Q detached as the target."""
-    crossq_actor_norm: bool = True
-    """With `crossq`: BatchRenorm layers in the actor too (the paper's and sb3-contrib's); it acts and draws next actions with the running statistics."""
-    batch_renorm_momentum: float = 0.01
+    crossq_actor_norm: bool | None = None
+    """With `crossq`: BatchRenorm layers in the actor too (the paper's and sb3-contrib's); it acts and draws next actions with the running statistics. None: on from state, off from pixels (on detached pixel features it diverged in 2 of 5 seeds)."""
+    batch_renorm_momentum: float = 0.1
     """With `crossq`: rate at which BatchRenorm's running statistics follow the batches'."""
     batch_renorm_warmup: int = 100_000
     """With `crossq`: training batches of plain batch normalisation before BatchRenorm renormalises towards the running statistics."""
-    adam_beta1: float = 0.9
+    adam_beta1: float = 0.5
     """Adam's beta1 for actor, critics and encoder (CrossQ uses 0.5); the temperature's keeps 0.9."""
-    n_step: int = 1
+    n_step: int = 3
     """Bootstrap after n steps: targets from n-step returns of the replay buffer (DrQ-v2 uses 3), cut short where an episode ends."""
     critic_hidden_sizes: tuple[int, ...] | None = None
     """Hidden layer widths of each critic; None: `hidden_sizes` (CrossQ's paper widens them to 2048)."""
@@ -191,7 +192,8 @@ class SAC:
         self.pixels = self.encoder.pixels
         feat = self.encoder.out_dim
         brn = dict(momentum=cfg.batch_renorm_momentum, warmup_steps=cfg.batch_renorm_warmup) if cfg.crossq else None
-        actor_norm = (lambda n: BatchRenorm(n, **brn)) if cfg.crossq and cfg.crossq_actor_norm else None
+        norm_actor = cfg.crossq and (cfg.crossq_actor_norm if cfg.crossq_actor_norm is not None else not self.pixels)
+        actor_norm = (lambda n: BatchRenorm(n, **brn)) if norm_actor else None
         self.actor = Actor(feat, self.action_dim, cfg.hidden_sizes, bf16=bf16, norm=actor_norm).to(self.device)
         critic_hidden = cfg.critic_hidden_sizes or cfg.hidden_sizes
         self.critic = TwinQ(feat + self.action_dim, critic_hidden, bf16=bf16, batch_renorm=brn).to(self.device)
