@@ -9,9 +9,11 @@ TORCH  := torch==2.14.1 torchvision==0.29.1
 # `make train`, alone on the machine, asks for two.
 export OMP_NUM_THREADS ?= 1
 
-# State SAC on the valve: ~8 minutes on 2 cores (SAC solved it in 35k-47.5k steps over 3 seeds).
-STEPS ?= 50000
-OUT   ?= runs/make-train
+# State SAC on the Fixed valve until its first evaluation with success >= 0.8, then an evaluation
+# video and eval.json. Seeds 0-4 each solve within the budget (README, "Results").
+SEED  ?= 0
+STEPS ?= 60000
+OUT   ?= runs/make-train-seed$(SEED)
 
 .PHONY: train test bench install clean
 
@@ -25,23 +27,29 @@ $(VENV)/.installed: pyproject.toml
 install: $(VENV)/.installed
 
 train: install
-	@if [ -f $(OUT)/metrics.csv ]; then echo "$(OUT) holds a run: continuing it (rm -r $(OUT) to start over)"; fi
+	@if [ -f $(OUT)/config.json ]; then echo "$(OUT) holds a run: continuing it (rm -r $(OUT) to start over)"; fi
 	$(VENV)/bin/dexsac train --algo sac --obs state --env dexsac/ValveTurnFixed-v0 \
-		--steps $(STEPS) --seed 0 --out $(OUT) --eval-every 5000 --eval-episodes 10 --torch-threads 2 \
-		$$(test -f $(OUT)/metrics.csv && echo --resume)
-	$(VENV)/bin/dexsac eval $(OUT) --episodes 3 --video $(OUT)/videos/eval.mp4 --json $(OUT)/eval.json
+		--steps $(STEPS) --seed $(SEED) --out $(OUT) --eval-every 2500 --eval-episodes 10 --stop-at-success 0.8 \
+		--torch-threads 2 $$(test -f $(OUT)/config.json && echo --resume)
+	$(VENV)/bin/dexsac eval $(OUT) --episodes 3 --video $(OUT)/videos/eval.mp4 --json $(OUT)/eval.json > /dev/null
+	@echo "evaluation: $(OUT)/eval.json, video: $(OUT)/videos/eval.mp4"
 
 test: install
 	$(PY) -m pytest -q
 
-# Throughput figures (minutes), the slow learning checks (Pendulum SAC, InvertedPendulum PPO),
-# then state SAC's time to solve the valve over 3 seeds (about an hour on 2 cores).
+# BENCHMARKS.md, in its order: throughput (minutes), the slow learning checks, then the state
+# time-to-solve compare of SAC and PPO (5 seeds, about 40 minutes on 2 cores) and the peers beside it
+# (sb3-contrib CrossQ and SB3 SAC, 5 seeds each, one to two hours).
 bench: install
 	$(PIP) install -q -e '.[test,bench]'
 	$(PY) benchmarks/env_throughput.py
+	$(PY) benchmarks/kernels.py
 	$(PY) benchmarks/sac_throughput.py
+	$(PY) benchmarks/resume_memory.py
 	$(PY) -m pytest -q -m slow
-	$(PY) benchmarks/sac_learning.py --obs state --seeds 3
+	$(VENV)/bin/dexsac compare --env dexsac/ValveTurnFixed-v0 --obs state --algos sac ppo --seeds 5 \
+		--steps 300000 --eval-every 2500 --eval-episodes 10 --stop-when-solved --out runs/compare-valve-state
+	$(PY) benchmarks/peers.py --seeds 5 --steps 100000 --out runs/peers --dexsac runs/compare-valve-state
 
 clean:
 	rm -rf $(VENV) runs build *.egg-info
