@@ -231,20 +231,25 @@ def outcome(run_dir, threshold: float | None) -> str:
     rows = read_metrics(run_dir)
     if not rows:
         return "no evaluation yet"
+
+    def minutes(row) -> str:
+        train, total = float(row["wall_time_s"]) / 60, float(row["wall_time_total_s"]) / 60
+        return f"{train:.1f} min of training ({total:.1f} in all)"
+
     last = rows[-1]
-    minutes = f"{float(last['wall_time_s']) / 60:.1f} min of training ({float(last['wall_time_total_s']) / 60:.1f} in all)"
     if last["eval_success_rate"] == "":
-        return f"finished: eval return {float(last['eval_return']):.1f} at step {int(last['step']):,}, after {minutes}"
+        step, score = int(last["step"]), float(last["eval_return"])
+        return f"finished: eval return {score:.1f} at step {step:,}, after {minutes(last)}"
     target = 0.8 if threshold is None else threshold
     solved = next((r for r in rows if float(r["eval_success_rate"]) >= target), None)
     if solved is not None:
-        return (f"SOLVED: success {float(solved['eval_success_rate']):.2f} >= {target:g} at step {int(solved['step']):,},"
-                f" after {float(solved['wall_time_s']) / 60:.1f} min of training")
+        rate = float(solved["eval_success_rate"])
+        return f"SOLVED: success {rate:.2f} >= {target:g} at step {int(solved['step']):,}, after {minutes(solved)}"
     best = max(rows, key=lambda r: float(r["eval_success_rate"]))
     error = last.get("eval_final_angle_error") or ""
     angle = f", median final angle error {float(error):.2f} rad" if error else ""
-    return (f"NOT SOLVED: success stayed below {target:g} to step {int(last['step']):,} (best {float(best['eval_success_rate']):.2f}"
-            f" at step {int(best['step']):,}{angle}), after {minutes}")
+    best_at = f"best {float(best['eval_success_rate']):.2f} at step {int(best['step']):,}{angle}"
+    return f"NOT SOLVED: success stayed below {target:g} to step {int(last['step']):,} ({best_at}), after {minutes(last)}"
 
 
 def _eval(args: argparse.Namespace) -> None:

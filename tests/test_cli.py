@@ -282,7 +282,8 @@ def test_the_last_line_says_whether_the_run_solved_at_which_step_and_after_how_l
 
     header = "step,wall_time_s,wall_time_total_s,eval_return,eval_success_rate,eval_final_angle_error\n"
     (tmp_path / "metrics.csv").write_text(header + "5000,60,70,-40,0.2,0.9\n10000,150,170,80,0.9,0.05\n")
-    assert outcome(tmp_path, 0.8) == "SOLVED: success 0.90 >= 0.8 at step 10,000, after 2.5 min of training"
+    assert outcome(tmp_path, 0.8) == ("SOLVED: success 0.90 >= 0.8 at step 10,000, after 2.5 min of training"
+                                       " (2.8 in all)")
     (tmp_path / "metrics.csv").write_text(header + "5000,60,70,-40,0.2,0.9\n10000,150,170,-30,0.1,0.61\n")
     assert outcome(tmp_path, None) == ("NOT SOLVED: success stayed below 0.8 to step 10,000 (best 0.20 at step 5,000, "
                                        "median final angle error 0.61 rad), after 2.5 min of training (2.8 in all)")
