@@ -277,7 +277,7 @@ def test_crossq_critic_loss_is_the_joint_pass_with_the_detached_next_half():
     # The batch statistics saw both halves: the norms' running means moved towards the joint batch's.
     first = agent.critic.norms[0]
     joint = torch.cat([torch.cat([batch.obs, batch.action], 1), torch.cat([batch.next_obs, next_action], 1)])
-    torch.testing.assert_close(first.running_mean[:7], 0.01 * joint.mean(0))
+    torch.testing.assert_close(first.running_mean[:7], agent.config.batch_renorm_momentum * joint.mean(0))
     assert not any(norm.training for norm in agent._critic_norms + agent._actor_norms)
 
 
