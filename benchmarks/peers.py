@@ -105,6 +105,8 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--out", default="runs/peers")
     parser.add_argument("--dexsac", default=None, help="a dexsac compare directory whose SAC runs to print beside")
+    parser.add_argument("--train-seeds", type=int, nargs="+", default=None,
+                        help="train only these seeds (default: all); two processes on disjoint seeds share one --out")
     args = parser.parse_args()
     print(machine_line())
     out = Path(args.out)
@@ -113,9 +115,9 @@ def main() -> None:
     for peer in args.peers:
         for seed in range(args.seeds):
             path = out / f"{peer}-seed{seed}.json"
-            if not path.exists():
+            if not path.exists() and (args.train_seeds is None or seed in args.train_seeds):
                 path.write_text(json.dumps(run(peer, seed, args.steps, args.eval_every, args.eval_episodes)) + "\n")
-            results[peer, seed] = json.loads(path.read_text())
+            results[peer, seed] = json.loads(path.read_text()) if path.exists() else None
     ours = dexsac_runs(args.dexsac)
 
     def cell(r: dict | None) -> str:
