@@ -41,7 +41,8 @@ CASES = {
     # name: (observation space, frame stack, SACConfig settings)
     STATE: (spaces.Box(-np.inf, np.inf, (21,), np.float32), 1, {}),
     "pixels compact (32x32x3 + proprio 18)": (PIXELS_32, 1, {"encoder": "compact"}),
-    "pixels compact, target encoder (SAC-AE)": (PIXELS_32, 1, {"encoder": "compact", "target_encoder": True}),
+    "pixels compact, target critics and encoder (SAC-AE)": (PIXELS_32, 1, {"encoder": "compact", "crossq": False,
+                                                             "target_encoder": True}),
     "pixels compact, 8 filters (its count until 2026-12-13)": (PIXELS_32, 1, {"encoder": "compact", "encoder_filters": 8}),
     "pixels paper (32x32x3 + proprio 18)": (PIXELS_32, 1, {"encoder": "paper"}),
     "pixels drq (84x84x9, 3 frames)": (spaces.Dict({"pixels": spaces.Box(0, 255, (84, 84, 9), np.uint8)}), 3, {"encoder": "drq"}),

@@ -427,6 +427,12 @@ def test_critic_trains_the_encoder_and_the_actor_does_not(proprio, monkeypatch):
     assert not changed(before_actor, agent.actor)
 
 
+def test_target_encoder_with_crossq_is_refused():
+    with pytest.raises(ValueError, match="--target-encoder needs --no-crossq"):
+        SACConfig(target_encoder=True).validate()
+    SACConfig(target_encoder=True, crossq=False).validate()
+
+
 @pytest.mark.parametrize("target_encoder", [False, True])
 def test_target_critics_read_the_online_encoder_or_its_polyak_copy(target_encoder):
     space = pixel_space(True)

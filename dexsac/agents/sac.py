@@ -1,10 +1,10 @@
 """Soft Actor-Critic (Haarnoja et al. 2018, "SAC Algorithms and Applications"), from state or pixels.
 
 Pixels follow the SAC-AE / DrQ routing: one encoder is shared by actor and critics, the
-critic loss alone trains it, and the actor sees detached features. By default the target
-critics read the online encoder's features of the next observation, the features the next
-action is drawn from (DrQ-v2); `target_encoder=True` gives them a Polyak-averaged copy of
-the encoder instead (SAC-AE, DrQ). Proprioception is appended after the encoder.
+critic loss alone trains it, and the actor sees detached features. The next observation's
+features come from the online encoder, the features the next action is drawn from (DrQ-v2);
+without CrossQ, `target_encoder=True` gives the target critics a Polyak-averaged copy of the
+encoder instead (SAC-AE, DrQ). Proprioception is appended after the encoder.
 
 The loop, as the harness (dexsac/train.py) drives it:
     act      -> uniform random actions for `learning_starts` steps, then a ~ pi(.|s)
@@ -130,6 +130,8 @@ class SACConfig:
             require(widths is None or (len(widths) > 0 and all(w > 0 for w in widths)),
                     f"--{name.replace('_', '-')} must be positive widths, got {widths}")
         require(0 <= self.adam_beta1 < 1, f"--adam-beta1 must be in [0, 1), got {self.adam_beta1}")
+        require(not (self.crossq and self.target_encoder),
+                "--target-encoder needs --no-crossq: CrossQ has no target critics")
         require(self.batch_renorm_momentum <= 1, f"--batch-renorm-momentum must be in (0, 1], got {self.batch_renorm_momentum}")
         require(self.batch_size <= self.buffer_size,
                 f"--batch-size {self.batch_size} is larger than --buffer-size {self.buffer_size}")
