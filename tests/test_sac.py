@@ -298,25 +298,6 @@ def test_crossq_acting_reads_running_stats_and_changes_nothing():
         assert torch.equal(value, state[key]), key
 
 
-def test_crossq_state_dict_round_trip():
-    space = pixel_space(True)
-    config = SACConfig(**CROSSQ)
-    agent = SAC(space, ACTIONS, config)
-    for _ in range(3):
-        agent.learn(random_batch(space))
-    assert "target_critic" not in agent.state_dict()
-    restored = SAC(space, ACTIONS, config)
-    restored.load_state_dict(copy.deepcopy(agent.state_dict()))
-    obs = batch_of_one(space.sample())
-    assert np.array_equal(agent.act(obs, deterministic=True), restored.act(obs, deterministic=True))
-    batch = random_batch(space)
-    torch.manual_seed(1)
-    a = agent.learn(batch)
-    torch.manual_seed(1)
-    b = restored.learn(batch)
-    assert a == b
-
-
 @pytest.mark.parametrize("crossq", [False, True])
 def test_n_step_discount_weights_the_bootstrap(crossq):
     """A batch with discount gamma^m bootstraps with that weight instead of gamma."""
@@ -490,17 +471,19 @@ def test_update_runs_and_losses_are_finite(space, precision):
     assert np.array_equal(agent.act(obs, deterministic=True), agent.act(obs, deterministic=True))
 
 
-def test_state_dict_round_trip_restores_behaviour():
+@pytest.mark.parametrize("settings", [SMALL, CROSSQ], ids=["target-critics", "crossq"])
+def test_state_dict_round_trip_restores_behaviour(settings):
     space = pixel_space(True)
-    config = SACConfig(**SMALL)
+    config = SACConfig(**settings)
     agent = SAC(space, ACTIONS, config)
-    for _ in range(2):
+    for _ in range(3):
         agent.learn(random_batch(space))
+    assert ("target_critic" in agent.state_dict()) == (not config.crossq)
     restored = SAC(space, ACTIONS, config)
     restored.load_state_dict(copy.deepcopy(agent.state_dict()))
     obs = batch_of_one(space.sample())
     assert np.array_equal(agent.act(obs, deterministic=True), restored.act(obs, deterministic=True))
-    assert restored.alpha.item() == agent.alpha.item() and restored.num_updates == 2
+    assert restored.alpha.item() == agent.alpha.item() and restored.num_updates == 3
     batch = random_batch(space)
     torch.manual_seed(1)
     a = agent.learn(batch)

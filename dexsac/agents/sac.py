@@ -18,7 +18,7 @@ One gradient step (`learn`) reads top to bottom:
     soft_update    -> theta' <- (1 - tau) theta' + tau theta
 
 `crossq` swaps the critics for CrossQ's (Bhatt et al., ICLR 2024): BatchRenorm layers, no target
-copies, and Q'(s', a') read from the same pass as Q(s, a) (`_update_critic_crossq`). `n_step`
+copies, and Q'(s', a') read from the same pass as Q(s, a) (`_joint_pass_q`). `n_step`
 bootstraps after up to n rewards (y = sum_k gamma^k r_k + gamma^m ...).
 """
 
@@ -284,18 +284,20 @@ class SAC:
         return metrics
 
     def update_critic(self, batch: Batch, features: torch.Tensor) -> dict[str, float]:
-        """Twin soft-Q regression onto the clipped double-Q target; also trains the encoder."""
-        if self.config.crossq:
-            return self._update_critic_crossq(batch, features)
+        """Twin soft-Q regression onto the clipped double-Q target; also trains the encoder.
+
+        y = r + gamma (1 - d) (min_j Q'_j(s', a') - alpha log pi(a'|s')), a' ~ pi(.|s') from the online
+        encoder's features of s'. Q' is the target critics' (`_target_critic_q`) or, with CrossQ, the
+        critics' own from the joint pass (`_joint_pass_q`).
+        """
         with torch.no_grad():
             next_features = self.encoder(batch.next_obs)
             next_action, next_log_prob = self.actor.sample(next_features)
-            target_features = next_features if self.target_encoder is None else self.target_encoder(batch.next_obs)
-            next_q = self.target_critic(target_features, next_action).min(dim=0).values
-            soft_value = next_q - self.alpha * next_log_prob  # V(s') = min Q'(s', a') - alpha log pi(a'|s')
+        read_q = self._joint_pass_q if self.config.crossq else self._target_critic_q
+        q, next_q = read_q(batch, features, next_features, next_action)  # (2, B) each, next_q without gradient
+        with torch.no_grad():
+            soft_value = next_q.min(dim=0).values - self.alpha * next_log_prob  # V(s')
             target = batch.reward + self.config.gamma * batch.not_done * soft_value
-
-        q = self.critic(features, batch.action)  # (2, B)
         critic_loss = (q - target).pow(2).mean(dim=1).sum()  # sum over the two critics of their MSE
 
         self.critic_optimizer.zero_grad(set_to_none=True)
@@ -303,31 +305,24 @@ class SAC:
         self.critic_optimizer.step()
         return {"critic_loss": critic_loss.item(), "q_mean": q.detach().mean().item()}
 
-    def _update_critic_crossq(self, batch: Batch, features: torch.Tensor) -> dict[str, float]:
+    def _target_critic_q(self, batch: Batch, features, next_features, next_action):
+        """Q(s, a), and Q'(s', a') from the target critics (on the target encoder's features, if any)."""
+        with torch.no_grad():
+            target_features = next_features if self.target_encoder is None else self.target_encoder(batch.next_obs)
+            next_q = self.target_critic(target_features, next_action)
+        return self.critic(features, batch.action), next_q
+
+    def _joint_pass_q(self, batch: Batch, features, next_features, next_action):
         """CrossQ: one critic pass over [(s, a); (s', a')] in BatchRenorm's training mode, no target critics.
 
-        y = r + gamma (1 - d) (min_j Q_j(s', a') - alpha log pi(a'|s')), the s' half detached. The batch
-        statistics span both halves, so the s half's loss also reaches the s' half's activations (its
-        Q-values carry no gradient). s' features come from the encoder without gradient; a' from the
-        actor with its running statistics.
+        The batch statistics span both halves, so the s half's loss also reaches the s' half's
+        activations; the s' half's Q-values are detached, the target.
         """
         n = batch.action.shape[0]
-        with torch.no_grad():
-            next_features = self.encoder(batch.next_obs)
-            next_action, next_log_prob = self.actor.sample(next_features)
         _set_training(self._critic_norms, True)
         q_all = self.critic(torch.cat([features, next_features]), torch.cat([batch.action, next_action]))  # (2, 2B)
         _set_training(self._critic_norms, False)
-        q = q_all[:, :n]
-        with torch.no_grad():
-            soft_value = q_all[:, n:].min(dim=0).values - self.alpha * next_log_prob
-            target = batch.reward + self.config.gamma * batch.not_done * soft_value
-        critic_loss = (q - target).pow(2).mean(dim=1).sum()
-
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_optimizer.step()
-        return {"critic_loss": critic_loss.item(), "q_mean": q.detach().mean().item()}
+        return q_all[:, :n], q_all[:, n:].detach()
 
     def update_actor(self, features: torch.Tensor) -> dict[str, float]:
         """Reparameterised policy step on (detached) features; the critics are held fixed.
