@@ -2,9 +2,9 @@
 
 The shapes are a pixel SAC update's (batch 256, 32x32 images, the compact encoder's 4
 filters). Per op, `--rounds` interleaved rounds of fast and plain calls in one process; the
-median of each. The random shift is also timed as torchvision.transforms.v2 would do it (a
-padded random crop drawn per image: v2's RandomCrop draws one offset per call), since
-torchvision is the field's library for image ops.
+median of each. The random shift and the colour augmentation are also timed as
+torchvision.transforms.v2 would do them (RandomCrop and ColorJitter called per image: v2 draws
+one set of parameters per call), since torchvision is the field's library for image ops.
 
     .venv/bin/python benchmarks/kernels.py [--rounds 5] [--calls 50]
 
@@ -29,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _common import machine_line  # noqa: E402
 
 import dexsac.agents.kernels as kernels  # noqa: E402
+from dexsac.agents.networks import random_colour  # noqa: E402
 
 
 def _timer(fn, calls: int) -> float:
@@ -57,6 +58,12 @@ def cases() -> dict:
         crop = v2.RandomCrop(32, padding=4, padding_mode="edge")
         return lambda: torch.stack([crop(image) for image in pixels])
 
+    def v2_colour():
+        from torchvision.transforms import v2
+
+        jitter = v2.ColorJitter(0.3, 0.3, 0.3, 0.15)
+        return lambda: torch.stack([jitter(image) for image in pixels])
+
     def pool(fn):
         def run():
             with torch.no_grad():
@@ -69,6 +76,8 @@ def cases() -> dict:
         "shift_images (random shift, pad 4)": (
             lambda: kernels.shift_images_fast(pixels, shift, 4), lambda: kernels.shift_images_plain(pixels, shift, 4),
             v2_shift),
+        "random_colour (networks, strength 0.3: one batched 3x3 matrix per image)": (
+            lambda: random_colour(pixels, 0.3), None, v2_colour),
         "max_pool_2x2 (no grad, 4 channels)": (pool(kernels.max_pool_2x2_fast), pool(kernels.max_pool_2x2_plain)),
     }
 
@@ -113,15 +122,18 @@ def main() -> None:
     print(machine_line())
     print(f"active: {kernels.ACTIVE}")
     for name, fns in cases().items():
-        fns = [fn() if fn.__name__ == "v2_shift" else fn for fn in fns]
+        fns = [fn() if fn is not None and fn.__name__.startswith("v2_") else fn for fn in fns]
         times = [[] for _ in fns]
         for _ in range(args.rounds):
             for i, fn in enumerate(fns):
-                times[i].append(_timer(fn, args.calls if i < 2 else max(args.calls // 10, 2)))
-        fast, plain, *v2 = (statistics.median(t) for t in times)
-        line = f"{name}: fast {fast:.3f} ms, plain {plain:.3f} ms ({plain / fast:.2f}x)"
+                if fn is not None:
+                    times[i].append(_timer(fn, args.calls if i < 2 else max(args.calls // 10, 2)))
+        fast, plain, *v2 = (statistics.median(t) if t else None for t in times)
+        line = f"{name}: fast {fast:.3f} ms"
+        if plain is not None:
+            line += f", plain {plain:.3f} ms ({plain / fast:.2f}x)"
         if v2:
-            line += f", torchvision v2 per-image RandomCrop {v2[0]:.3f} ms ({v2[0] / fast:.1f}x)"
+            line += f", torchvision v2 per image {v2[0]:.3f} ms ({v2[0] / fast:.1f}x)"
         print(line)
     faults = {}
     for mode in ("untuned", "tuned"):

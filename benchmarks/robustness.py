@@ -20,6 +20,7 @@ steps and compute minutes to solve, against the nominal case:
     state-dynamics1  state, Random valve, dynamics scale 1       grid: dynamics 0 1 2
     pixels-nominal   pixels, Random valve, nominal appearance    grid: appearance 0 1
     pixels-appear1   pixels, Random valve, appearance scale 1    grid: appearance 0 1
+    pixels-appear1-colour   the same, with colour augmentation (SAC --augment-colour 0.3)
 
     .venv/bin/python benchmarks/robustness.py --learning --cases state-nominal state-dynamics1
     .venv/bin/python benchmarks/robustness.py --learning --cases pixels-nominal pixels-appear1 --steps 300000
@@ -141,6 +142,8 @@ CASES = {
                        "grid": {"dynamics_scales": (0.0,), "appearance_scales": (0.0, 1.0)}},
     "pixels-appear1": {"obs": "pixels", "train": {"appearance_scale": 1.0},
                        "grid": {"dynamics_scales": (0.0,), "appearance_scales": (0.0, 1.0)}},
+    "pixels-appear1-colour": {"obs": "pixels", "train": {"appearance_scale": 1.0}, "sac": {"augment_colour": 0.3},
+                              "grid": {"dynamics_scales": (0.0,), "appearance_scales": (0.0, 1.0)}},
 }
 
 
@@ -157,7 +160,7 @@ def run_case(name: str, args) -> Path:
                          eval_episodes=args.eval_episodes, **case["train"])
     cfg = CompareConfig(algos=("sac",), seeds=args.seeds, train=shared, stop_when_solved=args.stop_when_solved,
                         workers=args.workers, out=str(Path(args.out) / name))
-    out = run_compare(cfg, {"sac": SACConfig()})
+    out = run_compare(cfg, {"sac": SACConfig(**case.get("sac", {}))})
     for seed in range(args.seeds):
         run = out / "runs" / f"sac-seed{seed}"
         if not (run / "robustness.json").exists():
@@ -191,7 +194,8 @@ def print_case(name: str, out: Path) -> dict:
     return summary
 
 
-PAIRS = (("state-dynamics1", "state-nominal"), ("pixels-appear1", "pixels-nominal"))  # randomised, nominal
+PAIRS = (("state-dynamics1", "state-nominal"), ("pixels-appear1", "pixels-nominal"),
+         ("pixels-appear1-colour", "pixels-nominal"))  # randomised, nominal
 
 
 def print_against_nominal(summaries: list[dict]) -> None:

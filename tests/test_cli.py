@@ -184,7 +184,7 @@ KINDS = {
     "init_alpha": "positive", "autotune_alpha": "bool", "target_entropy": "finite", "actor_update_every": "positive_int",
     "target_update_every": "positive_int", "encoder": "choice", "encoder_filters": "positive_int",
     "feature_dim": "non_negative_int", "target_encoder": "bool", "encoder_tau": "fraction", "augment": "bool",
-    "augment_pad": "non_negative_int", "precision": "choice", "crossq": "bool", "crossq_actor_norm": "bool",
+    "augment_pad": "non_negative_int", "augment_colour": "unit", "precision": "choice", "crossq": "bool", "crossq_actor_norm": "bool",
     "batch_renorm_momentum": "fraction", "batch_renorm_warmup": "non_negative_int", "adam_beta1": "beta",
     "n_step": "positive_int", "critic_hidden_sizes": "widths",
     # PPO
@@ -206,6 +206,7 @@ WRONG = {
     "non_negative": [*NOT_A_NUMBER, "nan", "inf", "-1"],
     "fraction": [*NOT_A_NUMBER, "nan", "1e400", "-1", "0", "2"],
     "beta": [*NOT_A_NUMBER, "nan", "inf", "-1", "1"],  # [0, 1)
+    "unit": [*NOT_A_NUMBER, "nan", "inf", "-1", "1.5"],  # [0, 1]
     "finite": [*NOT_A_NUMBER, "nan", "inf", "-inf"],
     "bool": ["abc"],  # given as --flag=abc: a switch takes no value
     "choice": ["bogus"],

@@ -113,6 +113,50 @@ def random_shift(pixels: torch.Tensor, pad: int = 4, generator: torch.Generator 
     return kernels.shift_images(pixels, shift, pad)
 
 
+# RGB -> YIQ (NTSC): Y is the luma (the grey weights of torchvision's rgb_to_grayscale), I and Q the chroma.
+_YIQ = torch.tensor([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]])
+
+
+def colour_jitter(pixels: torch.Tensor, brightness, contrast, saturation, hue) -> torch.Tensor:
+    """Image i's colours under its own factors: brightness, contrast, saturation (1: unchanged), hue (turns).
+
+    The order and the first three are torchvision's ColorJitter; hue turns the chroma about the grey
+    axis in YIQ, a linear stand-in for its HSV shift. All four are one 3x3 matrix and an offset per
+    image, clamped once at the end. (B, 3F, H, W) uint8 (F frames of RGB, each frame its image's
+    factors) in, the same out (channels-last memory).
+    """
+    b, c, h, w = pixels.shape
+    x = pixels.permute(0, 2, 3, 1).reshape(b, h * w * (c // 3), 3).float()
+    grey = _YIQ[0].to(x.device)
+    mean_grey = x.view(b, h * w, c // 3, 3).mean(dim=1) @ grey  # (B, F): contrast blends towards it
+    eye = torch.eye(3, device=x.device)
+    # Row-vector matrices (x @ M): saturation blends towards the pixel's grey, hue turns I and Q.
+    sat = saturation.view(b, 1, 1)
+    m = sat * eye + (1 - sat) * grey.view(1, 3, 1)
+    cos, sin = torch.cos(2 * math.pi * hue), torch.sin(2 * math.pi * hue)
+    turn = torch.zeros(b, 3, 3, device=x.device)
+    turn[:, 0, 0] = 1
+    turn[:, 1, 1], turn[:, 1, 2], turn[:, 2, 1], turn[:, 2, 2] = cos, -sin, sin, cos
+    yiq = _YIQ.to(x.device)
+    m = (brightness * contrast).view(b, 1, 1) * (m @ yiq.T @ turn.transpose(1, 2) @ torch.linalg.inv(yiq).T)
+    # Grey is a fixed point of saturation and hue, so contrast's offset passes through them unchanged.
+    offset = ((1 - contrast) * brightness).view(b, 1) * mean_grey  # (B, F)
+    y = torch.bmm(x, m).view(b, h * w, c // 3, 3).add_(offset.view(b, 1, -1, 1))
+    out = y.add_(0.5).clamp_(0, 255).to(torch.uint8).view(b, h, w, c)  # + 0.5, truncated: rounded
+    return out.permute(0, 3, 1, 2)
+
+
+def random_colour(pixels: torch.Tensor, strength: float, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Colour augmentation: brightness, contrast and saturation x U(1 - s, 1 + s), hue by U(-s/2, s/2) turns, per image.
+
+    torchvision's ColorJitter(s, s, s, s / 2), but drawn per image in one batched op (v2 draws once per call).
+    """
+    if strength <= 0:
+        return pixels
+    u = torch.rand(4, pixels.shape[0], device=pixels.device, generator=generator) * 2 - 1
+    return colour_jitter(pixels, 1 + strength * u[0], 1 + strength * u[1], 1 + strength * u[2], strength / 2 * u[3])
+
+
 class MaxPool2x2(nn.Module):
     """2x2 max-pool, stride 2 (odd edges dropped), as nn.MaxPool2d(2) computes it."""
 

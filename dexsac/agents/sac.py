@@ -41,6 +41,7 @@ from dexsac.agents.networks import (
     TwinQ,
     batch_renorm_layers,
     preset_filters,
+    random_colour,
     random_shift,
 )
 from dexsac.settings import check_choices, check_fields, require
@@ -93,6 +94,9 @@ class SACConfig:
     """Random-shift augmentation of obs and next_obs pixels in updates (DrQ)."""
     augment_pad: int = 4
     """Maximum shift, in pixels, of the augmentation."""
+    augment_colour: float = 0.0
+    """Colour augmentation of obs and next_obs pixels in updates, per image: brightness, contrast and saturation
+    x U(1 - s, 1 + s), hue turned by U(-s/2, s/2) (torchvision's ColorJitter(s, s, s, s/2)); 0: off."""
     precision: Literal["fp32", "bf16"] = "fp32"
     """Compute precision: "bf16" runs encoder convs and hidden layers under bfloat16 autocast (faster on AVX512-BF16/AMX CPUs and GPUs); outputs, losses and weights stay float32."""
     crossq: bool = True
@@ -121,7 +125,7 @@ class SACConfig:
             self,
             positive=("lr", "batch_size", "buffer_size", "updates_per_step", "init_alpha", "actor_update_every",
                       "target_update_every", "encoder_filters", "n_step", "batch_renorm_momentum"),
-            non_negative=("learning_starts", "feature_dim", "augment_pad", "batch_renorm_warmup"),
+            non_negative=("learning_starts", "feature_dim", "augment_pad", "batch_renorm_warmup", "augment_colour"),
             fractions=("gamma", "tau", "encoder_tau"),
             finite=("target_entropy",),
         )
@@ -129,6 +133,7 @@ class SACConfig:
             widths = getattr(self, name)
             require(widths is None or (len(widths) > 0 and all(w > 0 for w in widths)),
                     f"--{name.replace('_', '-')} must be positive widths, got {widths}")
+        require(self.augment_colour <= 1, f"--augment-colour must be in [0, 1], got {self.augment_colour}")
         require(0 <= self.adam_beta1 < 1, f"--adam-beta1 must be in [0, 1), got {self.adam_beta1}")
         require(not (self.crossq and self.target_encoder),
                 "--target-encoder needs --no-crossq: CrossQ has no target critics")
@@ -253,9 +258,10 @@ class SAC:
     # ------------------------------------------------------------------ learning
 
     def _augment(self, obs):
-        if not (self.pixels and self.config.augment):
+        if not self.pixels:
             return obs
-        return {**obs, "pixels": random_shift(obs["pixels"], self.config.augment_pad)}
+        pixels = random_shift(obs["pixels"], self.config.augment_pad) if self.config.augment else obs["pixels"]
+        return {**obs, "pixels": random_colour(pixels, self.config.augment_colour)}
 
     def learn(self, batch: Batch) -> dict[str, float]:
         """One gradient step of the critics (and, on schedule, actor and alpha), then the target update."""
