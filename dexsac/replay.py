@@ -250,7 +250,7 @@ class ReplayBuffer:
         for k in range(1, n_step):
             j = (idx + k) % self.capacity
             alive &= ~self.terminated[(j - 1) % self.capacity] & self.has_next[j]  # transition j continues it
-            reward += np.where(alive, gamma**k * self.rewards[j], 0.0)
+            reward[alive] += gamma**k * self.rewards[j[alive]]  # only written slots: no arithmetic on unset memory
             steps += alive
         last = (idx + steps - 1) % self.capacity
         return Batch(
