@@ -58,7 +58,7 @@ def test_each_frame_of_a_stack_gets_its_images_factors():
         assert torch.equal(out[:, 3 * frame : 3 * frame + 3], alone)
 
 
-def test_random_colour_draws_per_image_within_its_strength_and_zero_is_off():
+def test_random_colour_draws_per_image_reproducibly_and_zero_is_off():
     images = mid_range_images(64)
     assert random_colour(images, 0.0) is images
     out = random_colour(images, 0.3, torch.Generator().manual_seed(0))

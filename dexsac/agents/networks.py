@@ -115,6 +115,7 @@ def random_shift(pixels: torch.Tensor, pad: int = 4, generator: torch.Generator 
 
 # RGB -> YIQ (NTSC): Y is the luma (the grey weights of torchvision's rgb_to_grayscale), I and Q the chroma.
 _YIQ = torch.tensor([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]])
+_YIQ_INV = torch.linalg.inv(_YIQ)
 
 
 def colour_jitter(pixels: torch.Tensor, brightness, contrast, saturation, hue) -> torch.Tensor:
@@ -137,8 +138,8 @@ def colour_jitter(pixels: torch.Tensor, brightness, contrast, saturation, hue) -
     turn = torch.zeros(b, 3, 3, device=x.device)
     turn[:, 0, 0] = 1
     turn[:, 1, 1], turn[:, 1, 2], turn[:, 2, 1], turn[:, 2, 2] = cos, -sin, sin, cos
-    yiq = _YIQ.to(x.device)
-    m = (brightness * contrast).view(b, 1, 1) * (m @ yiq.T @ turn.transpose(1, 2) @ torch.linalg.inv(yiq).T)
+    to_yiq, from_yiq = _YIQ.T.to(x.device), _YIQ_INV.T.to(x.device)
+    m = (brightness * contrast).view(b, 1, 1) * (m @ to_yiq @ turn.transpose(1, 2) @ from_yiq)
     # Grey is a fixed point of saturation and hue, so contrast's offset passes through them unchanged.
     offset = ((1 - contrast) * brightness).view(b, 1) * mean_grey  # (B, F)
     y = torch.bmm(x, m).view(b, h * w, c // 3, 3).add_(offset.view(b, 1, -1, 1))
