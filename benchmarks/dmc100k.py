@@ -316,6 +316,12 @@ def measure_cost(args, sac: SACConfig, tasks: list[str]) -> None:
     for p, ms in update_ms.items():
         print(f"  {p[0]} {p[1]:>2} filters: {ms:7.1f} ms per update, {1e3 * statistics.median(cpu[p]):7.1f} ms CPU "
               f"(wall per round: {', '.join(f'{1e3 * x:.1f}' for x in seconds[p])})")
+    _, buffer = next(iter(timed.values()))  # every preset's buffer holds the same frames
+    start = time.perf_counter()
+    for _ in range(per_round):
+        buffer.sample(sac.batch_size, rng)
+    print(f"  of each update, drawing the batch (gathering and stacking frames for obs and next obs): "
+          f"{1e3 * (time.perf_counter() - start) / per_round:.1f} ms")
     act_ms = {}
     obs = {"pixels": stacked(0)[None]}
     for p, (agent, _) in timed.items():

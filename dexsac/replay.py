@@ -215,9 +215,12 @@ class ReplayBuffer:
             return self.frames[idx]
         back = np.arange(k - 1, -1, -1)  # oldest first, as the env concatenates them
         back = np.minimum(back[None, :], self.step_in_episode[idx][:, None])
-        frames = self.frames[(idx[:, None] - back) % self.capacity]  # (B, k, H, W, C)
-        b, _, h, w, _ = frames.shape
-        return frames.transpose(0, 2, 3, 1, 4).reshape(b, h, w, -1)  # a contiguous copy, stacks on the last axis
+        # Each pixel's C bytes as one item: the transpose then moves whole pixels, not single bytes.
+        pixel = self.frames.view(np.dtype((np.void, self.frames.shape[-1]))).squeeze(-1)
+        frames = pixel[(idx[:, None] - back) % self.capacity]  # (B, k, H, W)
+        b, _, h, w = frames.shape
+        stacked = np.ascontiguousarray(frames.transpose(0, 2, 3, 1))  # (B, H, W, k): stacks on the last axis
+        return stacked.view(self.frames.dtype).reshape(b, h, w, -1)
 
     def _obs(self, idx: np.ndarray):
         if self.frames is None:
