@@ -16,7 +16,9 @@ so both returns are out of 500) at the same env steps.
     .venv-robosuite/bin/python benchmarks/robosuite_learning.py --case lift --steps 1000000 --extend
     .venv-robosuite/bin/python benchmarks/robosuite_learning.py --case lift --smoke        # the pipeline, minutes
     .venv-robosuite/bin/python benchmarks/robosuite_learning.py --case lift --throughput    # steps/s -> the budget
-    .venv-robosuite/bin/python benchmarks/robosuite_learning.py --from runs/robosuite-lift  # print a finished one
+    .venv-robosuite/bin/python benchmarks/robosuite_learning.py --from runs/robosuite-lift  # print it, even mid-run
+    .venv-robosuite/bin/python benchmarks/robosuite_learning.py --from runs/robosuite-lift \
+        --write benchmarks/results/robosuite-lift                                           # its files, for the repo
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ import dexsac  # noqa: E402,F401 - chooses the GL backend before mujoco is impor
 from _common import machine_line  # noqa: E402
 from dexsac.agents.ppo import PPOConfig  # noqa: E402
 from dexsac.agents.sac import SACConfig  # noqa: E402
-from dexsac.compare.report import load_results  # noqa: E402
+from dexsac.compare.report import load_results, results_so_far  # noqa: E402
 from dexsac.compare.runner import CompareConfig, run_compare  # noqa: E402
 from dexsac.config import TrainConfig  # noqa: E402
 from dexsac.rundir import read_metrics  # noqa: E402
@@ -89,8 +91,13 @@ def print_figures(results: dict) -> None:
     s = results["settings"]
     print(f"{s['env']} from {s['obs']}: success >= {s['threshold']} over {s['eval_episodes']} episodes, "
           f"evaluated every {s['eval_every']} steps, budget {s['steps']} steps; env options {s['env_kwargs']}")
+    if not results.get("complete", True):
+        print(f"in progress: {len(results['runs'])} of {len(s['algos']) * s['seeds']} runs have evaluated")
     for run in results["runs"]:
-        if run["solved"]:
+        if run.get("running"):
+            text = (f"running: at {run['final_step']} steps, success {run['final_success_rate']}, "
+                    f"return {run['final_return']:.1f}, {run['final_wall_minutes']:.1f} min compute")
+        elif run["solved"]:
             text = (f"solved at {run['steps_to_solve']} steps = {run['robot_hours_to_solve']:.2f} robot hours, "
                     f"{run['wall_minutes_to_solve']:.1f} min compute")
         else:
@@ -114,6 +121,51 @@ def print_robosuite_reference(results: dict) -> None:
         cells = ", ".join("-" if value is None else f"{value:.0f}" for value in ours)
         print(f"  {step:>9,} steps: {cells:24s} | {median} ({low} - {high})")
     print("  ('-': the run had stopped on solving, or had not evaluated yet)")
+
+
+def write_lift_returns(results: dict, path: Path) -> None:
+    """returns.png: each SAC seed's evaluation return against env steps, over robosuite's published SAC band."""
+    from dexsac.compare.report import save_png
+
+    def draw(axes):
+        steps = sorted(ROBOSUITE_SAC_LIFT)
+        median, low, high = zip(*(ROBOSUITE_SAC_LIFT[step] for step in steps))
+        thousands = [step / 1000 for step in steps]
+        for ax, key, label in zip(axes, ("eval_return", "eval_success_rate"), ("return (of 500)", "success rate")):
+            for run in (r for r in results["runs"] if r["algo"] == "sac"):
+                curve = run["curve"]
+                ax.plot([row["step"] / 1000 for row in curve], [row[key] for row in curve], marker=".",
+                        label=f"dexsac SAC seed {run['seed']}")
+            ax.set_xlabel("env steps (thousands)")
+            ax.set_ylabel(f"evaluation {label}")
+            ax.grid(alpha=0.3)
+        last = max((row["step"] for r in results["runs"] for row in r["curve"]), default=steps[0]) / 1000
+        shown = [k for k, x in enumerate(thousands) if x <= max(last, thousands[0]) * 1.2]
+        axes[0].plot([thousands[k] for k in shown], [median[k] for k in shown], color="black",
+                     label="robosuite v1.0 SAC, median of 5")
+        axes[0].fill_between([thousands[k] for k in shown], [low[k] for k in shown], [high[k] for k in shown],
+                             color="grey", alpha=0.3, label="robosuite, min - max")
+        axes[1].axhline(THRESHOLD, color="grey", linestyle="--", linewidth=1, label="threshold")
+        axes[0].set_title("robosuite:Lift:Panda (state, OSC_POSE, horizon 500)")
+        for ax in axes:
+            ax.legend(fontsize=8)
+
+    save_png(path, draw)
+
+
+def write_report(results: dict, directory: Path) -> None:
+    """results.json and curves.png (summary.md once complete; returns.png for Lift) into `directory`."""
+    from dexsac.compare.report import summary_markdown, write_curves
+    from dexsac.rundir import write_atomic, write_json
+
+    directory.mkdir(parents=True, exist_ok=True)
+    write_json(directory / "results.json", results)
+    write_curves(results, directory / "curves.png")
+    if results.get("complete", True):
+        write_atomic(directory / "summary.md", summary_markdown(results))
+    if results["settings"]["env"].startswith("robosuite:Lift"):
+        write_lift_returns(results, directory / "returns.png")
+    print(f"wrote {', '.join(sorted(p.name for p in directory.iterdir()))} in {directory}")
 
 
 # ---------------------------------------------------------------------------- throughput -> budget
@@ -170,11 +222,18 @@ def main() -> None:
     parser.add_argument("--smoke", action="store_true", help="a few hundred steps, 1 seed: checks the pipeline")
     parser.add_argument("--throughput", action="store_true", help="measure steps/s and extrapolate the budget")
     parser.add_argument("--seconds", type=float, default=60.0, help="--throughput: about this long per algorithm")
-    parser.add_argument("--from", dest="existing", default=None, help="only print the results of this compare")
+    parser.add_argument("--from", dest="existing", default=None,
+                        help="only print the results of this compare, finished or in progress")
+    parser.add_argument("--write", default=None, help="with --from: write its results, curves (and summary) here")
     args = parser.parse_args()
+    if args.write and not args.existing:
+        parser.error("--write needs --from DIR (the compare to report)")
     print(machine_line())
     if args.existing:
-        print_figures(load_results(args.existing))
+        results = results_so_far(args.existing)
+        print_figures(results)
+        if args.write:
+            write_report(results, Path(args.write))
         return
     if args.throughput:
         started = time.perf_counter()

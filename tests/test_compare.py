@@ -8,6 +8,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from dexsac.agents.ppo import PPOConfig
@@ -18,8 +19,10 @@ from dexsac.compare.report import (
     build_results,
     criterion,
     iqm,
+    iqm_curve,
     iqm_interval,
     rescore,
+    results_so_far,
     run_result,
     summarize,
     summary_markdown,
@@ -173,6 +176,14 @@ def test_rescore_judges_the_same_curves_by_another_threshold():
     assert looser["criterion"] == {"metric": "eval_success_rate", "threshold": 0.3}
 
 
+def test_the_iqm_curve_carries_a_stopped_run_on_and_ends_a_running_one_at_its_last_evaluation():
+    grid = np.array([500.0, 1000.0, 2000.0])
+    runs = [{"curve": [row(1000, 1.0)], "running": True}, {"curve": [row(1000, 0.0)], "running": False}]
+    mid, _, _ = iqm_curve(runs, "eval_success_rate", lambda r: r["step"], grid)
+    assert np.isnan(mid[0]) and mid[1] == pytest.approx(0.5)
+    assert mid[2] == 0.0  # only the stopped run is known at 2000
+
+
 # ---------------------------------------------------------------------------- end to end
 
 
@@ -250,6 +261,27 @@ def test_an_interrupted_compare_resumes_unfinished_runs_and_reuses_finished_ones
     results = json.loads((tmp_path / "cmp" / "results.json").read_text())
     assert set(results["execution"]["runs"].values()) == {"reused"}
     assert (sac_dir / "metrics.csv").read_bytes() == metrics_before
+
+
+def test_results_so_far_shows_a_compare_in_progress_and_a_finished_one_as_written(tmp_path):
+    never = dict(return_threshold=-1e-9)  # Pendulum returns are negative: no run solves, so runs go to the budget
+    cfg = tiny_config(tmp_path / "cmp", workers=1, **never)
+    specs = run_specs(cfg, TINY_ALGOS)
+    check_compare_dir(Path(cfg.out), pinned_settings(cfg, TINY_ALGOS))
+    sac_cfg, sac_algo = specs["sac", 0]
+    train(dataclasses.replace(sac_cfg, steps=200), sac_algo)  # halfway; PPO has not started
+
+    so_far = results_so_far(cfg.out)
+    assert so_far["complete"] is False and "summary" not in so_far and "ratio" not in so_far
+    [run] = so_far["runs"]
+    assert (run["algo"], run["seed"], run["final_step"], run["running"], run["solved"]) == ("sac", 0, 200, True, False)
+    assert so_far["criterion"] == {"metric": "eval_return", "threshold": -1e-9}
+
+    run_compare(cfg, TINY_ALGOS)
+    finished = results_so_far(cfg.out)
+    assert finished == {**json.loads((tmp_path / "cmp" / "results.json").read_text()), "complete": True}
+    with pytest.raises(DexsacError, match="not a compare directory"):
+        results_so_far(tmp_path / "cmp" / "runs")
 
 
 def test_other_settings_in_the_same_directory_are_refused_in_one_line(tmp_path, capsys):

@@ -409,7 +409,7 @@ def _benchmark():
     return module
 
 
-def test_learning_benchmark_settings_are_valid_runs_and_lift_sits_beside_robosuites_figures(capsys):
+def test_learning_benchmark_settings_are_valid_runs_and_lift_sits_beside_robosuites_figures(capsys, tmp_path):
     bench = _benchmark()
     for case in bench.CASES:
         for smoke in (False, True):
@@ -429,3 +429,17 @@ def test_learning_benchmark_settings_are_valid_runs_and_lift_sits_beside_robosui
     assert row.split("|")[0].split(":")[1].strip() == "300"  # ours at 300k, beside robosuite's
     assert row.split("|")[1].strip() == "223 (178 - 289)"
     assert not any(line.strip().startswith("400,000") for line in lines)  # past our curve's end: no row
+
+    # a compare in progress (what `--from DIR` reads while it runs): a running seed, and the report files
+    curve = [{**r, "eval_success_rate": 0.1, "robot_time_s": r["step"] * 0.05, "wall_time_s": r["step"] / 30}
+             for r in curve]
+    running = {**results["runs"][0], "seed": 1, "running": True, "final_step": 20_000, "curve": curve[:2]}
+    results["runs"] = [{**results["runs"][0], "curve": curve}, running]
+    results |= {"complete": False, "criterion": {"metric": "eval_success_rate", "threshold": 0.8}}
+    results["settings"] |= {"algos": ["sac", "ppo"], "seeds": 3}
+    bench.print_figures(results)
+    out = capsys.readouterr().out
+    assert "in progress: 2 of 6 runs have evaluated" in out
+    assert "sac seed 1: running: at 20000 steps" in out and "sac seed 0: not solved within 300000" in out
+    bench.write_report(results, tmp_path / "report")
+    assert sorted(p.name for p in (tmp_path / "report").iterdir()) == ["curves.png", "results.json", "returns.png"]

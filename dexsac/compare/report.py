@@ -212,6 +212,33 @@ def load_results(compare_dir: str | os.PathLike) -> dict:
     return json.loads(path.read_text())
 
 
+def results_so_far(compare_dir: str | os.PathLike) -> dict:
+    """A compare's results while it runs (or after it stopped short): settings, criterion and each run's curve.
+
+    Built from compare.json and the evaluations each run has logged, with `complete` false and no summary
+    or ratio (a run still going is neither solved nor unsolved). A finished compare gives its results.json.
+    """
+    out = Path(compare_dir)
+    if (out / "results.json").is_file():
+        return {**load_results(out), "complete": True}
+    if not (out / "compare.json").is_file():
+        raise DexsacError(f"{compare_dir} is not a compare directory: compare.json is missing")
+    pinned = json.loads((out / "compare.json").read_text())
+    settings = pinned["settings"]
+    metric, threshold = criterion(settings["threshold"], settings["return_threshold"])
+    runs = []
+    for algo in settings["algos"]:
+        for seed in range(settings["seeds"]):
+            run_dir = out / "runs" / run_name(algo, seed)
+            curve = read_curve(run_dir) if (run_dir / "metrics.csv").is_file() else []
+            if curve:
+                run = run_result(algo, seed, curve, metric, threshold)
+                run["running"] = not run["solved"] and run["final_step"] < settings["steps"]
+                runs.append(run)
+    return {"settings": settings, "algo_configs": pinned["algo_configs"], "complete": False,
+            "criterion": {"metric": metric, "threshold": threshold}, "runs": runs}
+
+
 # ---------------------------------------------------------------------------- summary.md
 
 
@@ -309,12 +336,16 @@ def _carried(points: list[tuple[float, float]], grid: np.ndarray) -> np.ndarray:
 
 
 def iqm_curve(runs: list[dict], metric: str, x_of, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """IQM over seeds of `metric` at each grid point, with its 95% bootstrap band (a run's last value carries on)."""
+    """IQM over seeds of `metric` at each grid point, with its 95% bootstrap band.
+
+    A run that stopped (solved, or at the budget) carries its last value on; one still running ends there.
+    """
     table = []
     for run in runs:
         points = [(x_of(row), row[metric]) for row in run["curve"] if row[metric] is not None]
         if points:
-            table.append(_carried(points, grid))
+            values = _carried(points, grid)
+            table.append(np.where(grid > points[-1][0], np.nan, values) if run.get("running") else values)
     values = np.array(table)
     mid, low, high = (np.full(len(grid), np.nan) for _ in range(3))
     for j in range(len(grid)):
