@@ -42,7 +42,7 @@ from dexsac.rundir import read_metrics  # noqa: E402
 
 CASES = {
     # env id, env options, steps, evaluation every, checkpoint every (a Lift SAC checkpoint holds its replay buffer)
-    "lift": ("robosuite:Lift:Panda", {}, 500_000, 10_000, 50_000),
+    "lift": ("robosuite:Lift:Panda", {}, 300_000, 10_000, 50_000),
     "valve": ("robosuite:ValveTurn:PandaDexRH", {}, 300_000, 5_000, 25_000),
 }
 EVAL_EPISODES = 10
