@@ -154,15 +154,10 @@ def write_lift_returns(results: dict, path: Path) -> None:
 
 
 def write_report(results: dict, directory: Path) -> None:
-    """results.json and curves.png (summary.md once complete; returns.png for Lift) into `directory`."""
-    from dexsac.compare.report import summary_markdown, write_curves
-    from dexsac.rundir import write_atomic, write_json
+    """The compare's report files (report.write_report), and returns.png for Lift, into `directory`."""
+    from dexsac.compare import report
 
-    directory.mkdir(parents=True, exist_ok=True)
-    write_json(directory / "results.json", results)
-    write_curves(results, directory / "curves.png")
-    if results.get("complete", True):
-        write_atomic(directory / "summary.md", summary_markdown(results))
+    report.write_report(results, directory)
     if results["settings"]["env"].startswith("robosuite:Lift"):
         write_lift_returns(results, directory / "returns.png")
     print(f"wrote {', '.join(sorted(p.name for p in directory.iterdir()))} in {directory}")

@@ -387,6 +387,18 @@ def plot_curves(results: dict, axes) -> None:
     axes[0].set_title(f"{results['settings']['env']} ({results['settings']['obs']})")
 
 
+def write_report(results: dict, directory: str | os.PathLike) -> None:
+    """results.json, curves.png and, once the compare is complete, summary.md into `directory`."""
+    from dexsac import rundir
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    rundir.write_json(directory / "results.json", results)
+    if results.get("complete", True):
+        rundir.write_atomic(directory / "summary.md", summary_markdown(results))
+    write_curves(results, directory / "curves.png")
+
+
 def write_curves(results: dict, path: str | os.PathLike) -> None:
     """curves.png."""
     save_png(path, lambda axes: plot_curves(results, axes))

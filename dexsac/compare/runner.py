@@ -37,8 +37,7 @@ from dexsac.compare.report import (
     read_curve,
     run_name,
     run_result,
-    summary_markdown,
-    write_curves,
+    write_report,
 )
 from dexsac.config import TrainConfig, load_run_config, resume_mismatches
 from dexsac.errors import DexsacError
@@ -403,7 +402,5 @@ def run_compare(cfg: CompareConfig, algo_configs: dict[str, Any] | None = None) 
                             "runs": {run_name(*key): outcomes[key]["status"] for key in specs}}
     results["versions"] = package_versions()
     results["written"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-    rundir.write_json(out / "results.json", results)
-    rundir.write_atomic(out / "summary.md", summary_markdown(results))
-    write_curves(results, out / "curves.png")
+    write_report(results, out)
     return out
