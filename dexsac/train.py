@@ -12,6 +12,9 @@ is dexsac.rundir's. `observe` receives, for an env whose episode just ended, its
 observation (a truncated episode bootstraps from where it really ended); the next `act`
 the next episode's first.
 
+SIGINT (Ctrl-C) or SIGTERM ends the run at the end of its step with a checkpoint there, then
+raises KeyboardInterrupt: a stop loses no steps. A second Ctrl-C stops at once.
+
 Resume (``--resume``) continues the run in --out, wherever it now lives, from its newest
 complete checkpoint: agent, optimisers, replay buffer, counters, RNG states and elapsed
 time come back, and metrics rows written after it are dropped (they are recomputed), so
@@ -22,9 +25,12 @@ fresh episodes, so it is a valid continuation but not bit-identical to an uninte
 from __future__ import annotations
 
 import contextlib
+import os
 import platform
 import random
+import signal
 import sys
+import threading
 import time
 from collections import defaultdict, deque
 from dataclasses import asdict, replace
@@ -121,7 +127,7 @@ def train(cfg: TrainConfig, algo_cfg=None) -> Path:
     with contextlib.closing(envs), contextlib.closing(_eval_env(cfg)) as eval_env:
         frames = getattr(eval_env.unwrapped, "frames_per_step", 1)  # env steps (frames) per agent step
         run_dir.mkdir(parents=True, exist_ok=True)
-        with rundir.lock(run_dir, "dexsac train"):
+        with rundir.lock(run_dir, "dexsac train"), StopSignals() as stop:
             device = resolve_device(cfg.device)
             start = _starting_checkpoint(run_dir, cfg, algo_cfg, device)
             if start is not None and _nothing_left(start, cfg):
@@ -133,8 +139,41 @@ def train(cfg: TrainConfig, algo_cfg=None) -> Path:
             if start is not None:
                 agent.load_state_dict({**start.agent, "replay": start.replay})
             _write_config(run_dir, cfg, algo_cfg, eval_env, device, resumed=start is not None)
-            _Loop(cfg, agent, envs, eval_env, run_dir, start, frames).run()
+            _Loop(cfg, agent, envs, eval_env, run_dir, start, frames).run(stop)
     return run_dir
+
+
+class StopSignals:
+    """While in force, SIGINT and SIGTERM only record a stop request (`signal`); a second SIGINT raises at once.
+
+    The loop reads it at the end of each step, so a stop never leaves the agent or its buffer halfway
+    through a step. Handlers can only be set from the main thread; elsewhere the signals keep theirs.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.signal: int | None = None
+        self._previous: dict = {}
+
+    def _request(self, signum, frame) -> None:
+        if self.signal is not None:
+            if signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            return
+        self.signal = signum
+        # os.write, not print: a handler that prints while the loop is printing would re-enter sys.stderr.
+        os.write(2, f"dexsac: {signal.Signals(signum).name}: stopping at the end of this step, with a checkpoint "
+                    "(Ctrl-C again to stop at once)\n".encode())
+
+    def __enter__(self) -> StopSignals:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = {s: signal.signal(s, self._request) for s in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, signal.SIG_DFL if handler is None else handler)  # None: a handler set outside Python
 
 
 def _eval_env(cfg: TrainConfig):
@@ -254,6 +293,7 @@ class _Loop:
         self.evaluation: dict | None = None  # the evaluation at this step, for checkpoint ranking
         self.last_return = saved.get("last_return")
         self.stopped = False  # an evaluation met the stop rule: the loop ends there
+        self.checkpointed_step = self.step  # the step of the newest checkpoint (a resume's own, or 0)
         self.clock = _Clock(saved.get("wall_time_total_s", 0.0), saved.get("paused_s", 0.0))
         self.dt, _ = env_dt(eval_env)
         self.metrics = rundir.MetricsLog(run_dir / "metrics.csv", METRIC_COLUMNS)
@@ -264,13 +304,14 @@ class _Loop:
         self.pbar = tqdm(total=cfg.steps, initial=self.step, unit="step", dynamic_ncols=True,
                          disable=not cfg.progress, smoothing=0.1)
 
-    def run(self) -> None:
+    def run(self, stop: StopSignals | None = None) -> None:
         cfg, agent, envs = self.cfg, self.agent, self.envs
+        stop = stop or StopSignals()
         # A resumed run starts fresh episodes, seeded from the run seed and the episode count.
         obs, _ = envs.reset(seed=derive_seed(cfg.seed, TRAIN_EPISODES, self.train_episodes))
         returns = np.zeros(envs.num_envs)
         try:
-            while self.step < cfg.steps and not self.stopped:
+            while self.step < cfg.steps and not self.stopped and stop.signal is None:
                 action = agent.act(obs)
                 next_obs, reward, terminated, truncated, info = envs.step(action)
                 done = terminated | truncated
@@ -286,6 +327,13 @@ class _Loop:
             self.pbar.close()
             if self.tb:
                 self.tb.close()
+        if stop.signal is not None:
+            if self.step > self.checkpointed_step:
+                with self.clock.paused():
+                    self._checkpoint()
+            saved = f"checkpoint in {self.dir / 'checkpoints'}" if self.checkpointed_step else "no checkpoint yet"
+            print(f"dexsac: stopped at step {self.step}, {saved}", file=sys.stderr, flush=True)
+            raise KeyboardInterrupt
 
     # ---- the schedule
 
@@ -370,6 +418,7 @@ class _Loop:
         evaluation = self.evaluation if self.evaluation and self.evaluation["step"] == self.step else None
         rundir.save_checkpoint(self.dir, self.step, agent_state, trainer_state, replay, evaluation,
                                self.cfg.keep_checkpoints)
+        self.checkpointed_step = self.step
 
     # ---- the books
 

@@ -70,6 +70,32 @@ def test_resume_after_sigkill_finishes_the_same_run(tmp_path):
     assert [event["event"] for event in config["history"]] == ["created", "resumed"]
 
 
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="two workers need two cores")
+def test_sigterm_to_a_compare_checkpoints_its_runs_where_they_are_and_starts_no_other(tmp_path):
+    out = tmp_path / "cmp"
+    proc = dexsac_process(
+        "compare", "--env", "Pendulum-v1", "--steps", "50000", "--eval-every", "100", "--eval-episodes", "1",
+        "--return-threshold=1e9", "--algos", "sac", "--seeds", "3", "--workers", "2", "--sac-learning-starts", "100",
+        "--sac-batch-size", "32", "--sac-hidden-sizes", "32", "32", "--out", str(out),
+    )  # fmt: skip
+    runs = [out / "runs" / f"sac-seed{seed}" for seed in (0, 1)]
+    deadline = time.monotonic() + 120
+    while not all((run / "metrics.csv").exists() and steps_in(run / "metrics.csv") for run in runs):
+        assert proc.poll() is None, proc.communicate()[1]
+        assert time.monotonic() < deadline, "the two runs had no evaluation within 120 s"
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr
+    stopped = {Path(line.split(" checkpoint in ")[1]).parent.name: int(line.split()[4].rstrip(","))
+               for line in stderr.splitlines() if line.startswith("dexsac: stopped at step")}
+    assert set(stopped) == {"sac-seed0", "sac-seed1"}, stderr
+    for run in runs:
+        assert load_checkpoint(find_checkpoint(run)[0]).step == stopped[run.name] >= 100
+    assert not (out / "runs" / "sac-seed2").exists()  # the third run never started
+    assert "dexsac: interrupted (rerun the same command" in stderr
+
+
 def test_unknown_env_is_one_error_line_from_the_console(tmp_path):
     proc = dexsac_process("train", "--env", "NoSuchEnv-v9", "--steps", "10", "--out", str(tmp_path / "x"))
     _, stderr = proc.communicate(timeout=60)

@@ -225,3 +225,25 @@ def test_unknown_obs_mode_is_a_value_error():
 def test_unknown_env_id_suggests_a_close_one():
     with pytest.raises(ValueError, match="did you mean dexsac/ValveTurnFixed-v0"):
         make_env("dexsac/ValveTurnFixd-v0")
+
+
+def test_async_env_workers_leave_ctrl_c_to_the_training_loop():
+    import os
+    import signal
+    import time
+
+    from dexsac.envs import make_vector_env
+
+    before = signal.getsignal(signal.SIGINT)
+    envs = make_vector_env("Pendulum-v1", "state", num_envs=2, mode="async")
+    try:
+        assert signal.getsignal(signal.SIGINT) is before  # this process keeps its own handler
+        envs.reset(seed=0)
+        for worker in envs.processes:  # what a Ctrl-C in the terminal sends the whole process group
+            os.kill(worker.pid, signal.SIGINT)
+            os.kill(worker.pid, signal.SIGTERM)
+        time.sleep(0.2)
+        _, reward, *_ = envs.step(envs.action_space.sample())  # the workers still step
+        assert reward.shape == (2,) and all(worker.is_alive() for worker in envs.processes)
+    finally:
+        envs.close()

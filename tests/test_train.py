@@ -6,6 +6,7 @@ import csv
 import dataclasses
 import json
 import shutil
+import signal
 
 import gymnasium as gym
 import numpy as np
@@ -220,3 +221,48 @@ def test_stop_at_success_ends_the_run_at_the_first_solving_evaluation(tmp_path):
     # Without the stop rule the same run continues to its budget.
     train(dataclasses.replace(cfg, resume=True, stop_at_success=None, steps=300), sac)
     assert [int(r["step"]) for r in read_metrics(out)] == [100, 200, 300]
+
+
+def _signal_on_observe(monkeypatch, signals: dict[int, int]) -> None:
+    """The process signals itself from inside the loop as the agent observes transition k (signals[k]: one or more)."""
+    import os
+
+    from dexsac.agents.sac import SAC
+
+    observe, seen = SAC.observe, [0]
+
+    def observing(self, *args, **kwargs):
+        observe(self, *args, **kwargs)
+        seen[0] += 1
+        for signum in np.atleast_1d(signals.get(seen[0], [])):
+            os.kill(os.getpid(), int(signum))  # handled before os.kill returns, when it signals its own process
+
+    monkeypatch.setattr(SAC, "observe", observing)
+
+
+@pytest.mark.parametrize("stop", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_a_stop_signal_ends_the_step_with_a_checkpoint_there_and_resume_loses_nothing(tmp_path, monkeypatch, stop):
+    out = tmp_path / "run"
+    before = signal.getsignal(stop)
+    _signal_on_observe(monkeypatch, {250: stop})
+    with pytest.raises(KeyboardInterrupt):
+        train(*tiny(out, steps=400))
+    assert signal.getsignal(stop) is before  # the loop's handler is gone with it
+    ckpt = load_checkpoint(latest(out))
+    assert ckpt.step == 250  # the step the signal came in, not the last scheduled checkpoint (200)
+    assert int(ckpt.replay["has_next"].sum()) >= 250 - 2  # every transition so far (episode ends aside)
+    assert [int(r["step"]) for r in read_metrics(out)] == [100, 200]
+
+    monkeypatch.undo()
+    train(*tiny(out, steps=400, resume=True))
+    assert [int(r["step"]) for r in read_metrics(out)] == [100, 200, 300, 400]
+    final = load_checkpoint(latest(out))
+    assert final.step == 400 and int(final.replay["has_next"].sum()) >= 400 - 3
+
+
+def test_a_second_ctrl_c_stops_at_once_without_a_checkpoint(tmp_path, monkeypatch):
+    out = tmp_path / "run"
+    _signal_on_observe(monkeypatch, {250: [signal.SIGINT, signal.SIGINT]})
+    with pytest.raises(KeyboardInterrupt):
+        train(*tiny(out, steps=400))
+    assert load_checkpoint(latest(out)).step == 200  # the scheduled one: the second Ctrl-C came before the stop's

@@ -21,6 +21,7 @@ import json
 import multiprocessing
 import os
 import shutil
+import signal
 import sys
 import threading
 import time
@@ -221,6 +222,10 @@ def _init_worker(torch_threads: int) -> None:
     # Before torch is imported in the fresh (spawned) process, so OpenMP starts with this many threads.
     os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = str(torch_threads)
     allocator.keep_freed_memory()
+    # Between runs a worker ignores both: a stop is the compare's to order (_stop_runs), and the
+    # run in progress sets its own handlers (dexsac.train.StopSignals).
+    for stop in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(stop, signal.SIG_IGN)
     # A worker outliving a killed compare would keep writing its run while the rerun resumes it.
     threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True).start()
 
@@ -270,20 +275,60 @@ def _execute(cfg: CompareConfig, specs: dict, workers: int, report) -> dict:
             report(key, outcomes[key])
         return outcomes
     context = multiprocessing.get_context("spawn")  # fork would copy torch's threads and GL state
-    with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker,
-                             initargs=(cfg.train.torch_threads,)) as pool:
-        futures = {pool.submit(run_one, *spec): key for key, spec in specs.items()}
-        pending = set(futures)
-        while pending:
-            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for future in finished:
-                key = futures[future]
-                try:
-                    outcomes[key] = future.result()
-                except Exception as exc:  # noqa: BLE001 - one failed run must not lose the others
-                    outcomes[key] = _failure(exc)
-                report(key, outcomes[key])
+    queue, running = list(specs.items()), {}
+    with _sigterm_interrupts(), ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker,
+                                                    initargs=(cfg.train.torch_threads,)) as pool:
+        try:
+            while queue or running:
+                # One run per free worker, so that no run waits in the pool's queue when a stop comes.
+                while queue and len(running) < workers:
+                    key, spec = queue.pop(0)
+                    running[pool.submit(run_one, *spec)] = key
+                finished, _ = wait(running, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    key = running.pop(future)
+                    try:
+                        outcomes[key] = future.result()
+                    except Exception as exc:  # noqa: BLE001 - one failed run must not lose the others
+                        outcomes[key] = _failure(exc)
+                    report(key, outcomes[key])
+        except KeyboardInterrupt:
+            _stop_runs(running)
+            raise
     return outcomes
+
+
+@contextlib.contextmanager
+def _sigterm_interrupts():
+    """SIGTERM raises KeyboardInterrupt here, as Ctrl-C does, so that a killed compare stops its runs in order."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
+
+
+def _stop_runs(running: dict) -> None:
+    """Ask the workers' runs to end with a checkpoint (SIGTERM: see dexsac.train.StopSignals) and wait for them.
+
+    SIGTERM is sent again every few seconds: a run that had not yet set its handler ignored the first.
+    """
+    if not running:
+        return
+    print(f"compare: stopping; {len(running)} run(s) in progress end with a checkpoint (Ctrl-C again: at once)",
+          file=sys.stderr)
+    while not all(future.done() for future in running):
+        for worker in multiprocessing.active_children():
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(worker.pid, signal.SIGTERM)
+        wait(running, timeout=5.0)
 
 
 def _import_ray():

@@ -7,11 +7,14 @@ render, and rescales Box actions to [-1, 1] so agents never see env bounds.
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 import functools
 import inspect
 import os
 import re
+import signal
+import threading
 
 import gymnasium as gym
 import numpy as np
@@ -204,8 +207,24 @@ def make_vector_env(
     if mode == "auto":
         mode = "async" if num_envs > 1 and num_envs + torch_threads <= (os.cpu_count() or 1) else "sync"
     fns = [functools.partial(make_env, env_id, obs, **kwargs) for _ in range(num_envs)]
-    cls = gym.vector.AsyncVectorEnv if mode == "async" else gym.vector.SyncVectorEnv
-    return cls(fns, autoreset_mode=AutoresetMode.SAME_STEP)
+    if mode == "sync":
+        return gym.vector.SyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
+    with _stops_ignored():  # the workers inherit it: Ctrl-C is the training loop's to act on, not theirs
+        return gym.vector.AsyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
+
+
+@contextlib.contextmanager
+def _stops_ignored():
+    """SIGINT and SIGTERM ignored for the block (main thread only: elsewhere nothing changes)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, signal.SIG_DFL if handler is None else handler)
 
 
 def final_observations(next_obs, done: np.ndarray, info: dict):
