@@ -20,6 +20,7 @@ from dexsac.compare.report import (
     criterion,
     iqm,
     iqm_curve,
+    plot_curves,
     iqm_interval,
     rescore,
     results_so_far,
@@ -182,6 +183,23 @@ def test_the_iqm_curve_carries_a_stopped_run_on_and_ends_a_running_one_at_its_la
     mid, _, _ = iqm_curve(runs, "eval_success_rate", lambda r: r["step"], grid)
     assert np.isnan(mid[0]) and mid[1] == pytest.approx(0.5)
     assert mid[2] == 0.0  # only the stopped run is known at 2000
+
+
+
+def test_the_curves_legend_says_how_many_seeds_are_still_running():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    results = results_for({("sac", 0): [row(1000, 1.0)], ("sac", 1): [row(1000, 0.5)], ("ppo", 0): [row(1000, 0.2)]})
+    results["runs"][1]["running"] = True
+    fig, axes = plt.subplots(1, 2)
+    plot_curves(results, axes)
+    labels = axes[0].get_legend_handles_labels()[1]
+    plt.close(fig)
+    assert "sac (IQM of 2 seeds, 1 running: each counted to its last evaluation)" in labels
+    assert "ppo (IQM of 1 seed)" in labels
 
 
 # ---------------------------------------------------------------------------- end to end

@@ -376,7 +376,10 @@ def plot_curves(results: dict, axes) -> None:
                 ax.plot([x_of(p) for p in points], [p[metric] for p in points], color=colour, alpha=0.25, linewidth=1)
             grid = np.linspace(0, max(ends), 120)
             mid, low, high = iqm_curve(runs, metric, x_of, grid)
-            ax.plot(grid, mid, color=colour, linewidth=2.2, label=f"{algo} (IQM of {len(runs)} seeds)")
+            running = sum(bool(r.get("running")) for r in runs)
+            # A running seed leaves the IQM after its last evaluation: past it, fewer seeds make it.
+            of = f"{len(runs)} seed{'s' * (len(runs) != 1)}" + (f", {running} running: each counted to its last evaluation" if running else "")
+            ax.plot(grid, mid, color=colour, linewidth=2.2, label=f"{algo} (IQM of {of})")
             ax.fill_between(grid, low, high, color=colour, alpha=0.2, linewidth=0)
     for ax, xlabel in zip(axes, ("robot hours (env steps x dt)", "wall-clock minutes (training compute)")):
         ax.axhline(threshold, color="grey", linestyle="--", linewidth=1, label="threshold")
