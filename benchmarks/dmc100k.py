@@ -27,11 +27,9 @@ import argparse
 import contextlib
 import json
 import math
-import multiprocessing
 import statistics
 import sys
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -45,12 +43,11 @@ from dexsac.cli import _add_fields  # noqa: E402 - the SAC flags exactly as `dex
 from dexsac.compare.report import read_curve, run_name  # noqa: E402
 from dexsac.compare.runner import (  # noqa: E402
     CompareConfig,
-    _init_worker,
     check_compare_dir,
     pinned_settings,
     probe_env,
     run_compare,
-    run_one,
+    run_local,
     run_specs,
 )
 from dexsac.config import TrainConfig  # noqa: E402
@@ -122,24 +119,17 @@ def run_all(compares: list[CompareConfig], sac: SACConfig, workers: int) -> list
         jobs.sort(key=lambda job: -job[0])  # most agent steps (updates) first: the two workers finish together
         print(f"dmc100k: {len(jobs)} runs, {workers} at a time", file=sys.stderr, flush=True)
         failures = []
-        context = multiprocessing.get_context("spawn")  # fork would copy torch's threads and GL state
-        with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker,
-                                 initargs=(compares[0].train.torch_threads,)) as pool:
-            futures = {pool.submit(run_one, *spec): name for _, name, spec in jobs}
-            pending = set(futures)
-            while pending:
-                done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for future in done:
-                    name = futures[future]
-                    try:
-                        outcome = future.result()
-                    except Exception as exc:  # noqa: BLE001 - one failed run must not stop the others
-                        failures.append(f"{name}: {type(exc).__name__}: {' '.join(str(exc).split())[:300]}")
-                        print(f"dmc100k: {name} FAILED: {failures[-1]}", file=sys.stderr, flush=True)
-                        continue
-                    last = outcome["curve"][-1] if outcome["curve"] else {}
-                    print(f"dmc100k: {name} {outcome['status']}: return {last.get('eval_return')} at "
-                          f"{last.get('step')} frames", file=sys.stderr, flush=True)
+
+        def report(name: str, outcome: dict) -> None:
+            if "error" in outcome:
+                failures.append(f"{name}: {outcome['error']}")
+                print(f"dmc100k: {name} FAILED: {failures[-1]}", file=sys.stderr, flush=True)
+                return
+            last = outcome["curve"][-1] if outcome["curve"] else {}
+            print(f"dmc100k: {name} {outcome['status']}: return {last.get('eval_return')} at "
+                  f"{last.get('step')} frames", file=sys.stderr, flush=True)
+
+        run_local({name: spec for _, name, spec in jobs}, workers, compares[0].train.torch_threads, report)
     return failures
 
 

@@ -263,9 +263,19 @@ def _failure(exc: BaseException) -> dict:
 
 def _execute(cfg: CompareConfig, specs: dict, workers: int, report) -> dict:
     """Run every spec on local workers; report(key, outcome) as each finishes. Returns key -> outcome."""
-    outcomes: dict = {}
     print(f"compare: {len(specs)} runs in {Path(cfg.out) / 'runs'}, {workers} worker(s) of "
           f"{cfg.train.torch_threads} torch thread(s)", file=sys.stderr)
+    return run_local(specs, workers, cfg.train.torch_threads, report)
+
+
+def run_local(specs: dict, workers: int, torch_threads: int, report) -> dict:
+    """`run_one(*spec)` for every spec, in order, `workers` at a time; report(key, outcome) as each ends.
+
+    One worker runs them in this process; more, in spawned worker processes. A failed run's outcome is
+    {"error": ...} and the others go on. Ctrl-C or SIGTERM ends the runs in progress with a checkpoint
+    each (`_stop_runs`), starts no other, and raises KeyboardInterrupt.
+    """
+    outcomes: dict = {}
     if workers == 1:  # in this process: nothing to spawn, and a debugger sees the run
         for key, spec in specs.items():
             try:
@@ -277,7 +287,7 @@ def _execute(cfg: CompareConfig, specs: dict, workers: int, report) -> dict:
     context = multiprocessing.get_context("spawn")  # fork would copy torch's threads and GL state
     queue, running = list(specs.items()), {}
     with _sigterm_interrupts(), ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker,
-                                                    initargs=(cfg.train.torch_threads,)) as pool:
+                                                    initargs=(torch_threads,)) as pool:
         try:
             while queue or running:
                 # One run per free worker, so that no run waits in the pool's queue when a stop comes.
