@@ -433,4 +433,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except KeyboardInterrupt:  # the runs in progress checkpointed where they were (dexsac.train.StopSignals)
+        sys.exit("dmc100k: stopped; rerun the same command to resume")

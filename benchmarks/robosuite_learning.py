@@ -247,4 +247,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except KeyboardInterrupt:  # the runs in progress checkpointed where they were (dexsac.train.StopSignals)
+        sys.exit("robosuite_learning: stopped; rerun the same command to resume")

@@ -198,7 +198,7 @@ def test_the_curves_legend_says_how_many_seeds_are_still_running():
     plot_curves(results, axes)
     labels = axes[0].get_legend_handles_labels()[1]
     plt.close(fig)
-    assert "sac (IQM of 2 seeds, 1 running: each counted to its last evaluation)" in labels
+    assert "sac (IQM of 2 seeds, 1 still running)" in labels
     assert "ppo (IQM of 1 seed)" in labels
 
 

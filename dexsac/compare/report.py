@@ -378,7 +378,7 @@ def plot_curves(results: dict, axes) -> None:
             mid, low, high = iqm_curve(runs, metric, x_of, grid)
             running = sum(bool(r.get("running")) for r in runs)
             # A running seed leaves the IQM after its last evaluation: past it, fewer seeds make it.
-            of = f"{len(runs)} seed{'s' * (len(runs) != 1)}" + (f", {running} running: each counted to its last evaluation" if running else "")
+            of = f"{len(runs)} seed{'s' * (len(runs) != 1)}" + (f", {running} still running" if running else "")
             ax.plot(grid, mid, color=colour, linewidth=2.2, label=f"{algo} (IQM of {of})")
             ax.fill_between(grid, low, high, color=colour, alpha=0.2, linewidth=0)
     for ax, xlabel in zip(axes, ("robot hours (env steps x dt)", "wall-clock minutes (training compute)")):
@@ -386,7 +386,7 @@ def plot_curves(results: dict, axes) -> None:
         ax.set_xlabel(xlabel)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-        ax.legend()
+        ax.legend(fontsize="small")
     axes[0].set_title(f"{results['settings']['env']} ({results['settings']['obs']})")
 
 
