@@ -30,7 +30,6 @@ import platform
 import random
 import signal
 import sys
-import threading
 import time
 from collections import defaultdict, deque
 from dataclasses import asdict, replace
@@ -55,6 +54,7 @@ from dexsac.config import (
 from dexsac.envs import check_env_id, final_observations, make_env, make_vector_env
 from dexsac.errors import DexsacError
 from dexsac.evaluate import evaluate
+from dexsac.signals import handlers
 from dexsac.video import VideoWriter, video_fps
 
 METRIC_COLUMNS = [
@@ -154,7 +154,6 @@ class StopSignals:
 
     def __init__(self):
         self.signal: int | None = None
-        self._previous: dict = {}
 
     def _request(self, signum, frame) -> None:
         if self.signal is not None:
@@ -167,13 +166,12 @@ class StopSignals:
                     "(Ctrl-C again to stop at once)\n".encode())
 
     def __enter__(self) -> StopSignals:
-        if threading.current_thread() is threading.main_thread():
-            self._previous = {s: signal.signal(s, self._request) for s in self.SIGNALS}
+        self._handlers = handlers(dict.fromkeys(self.SIGNALS, self._request))
+        self._handlers.__enter__()
         return self
 
     def __exit__(self, *exc) -> None:
-        for s, handler in self._previous.items():
-            signal.signal(s, signal.SIG_DFL if handler is None else handler)  # None: a handler set outside Python
+        self._handlers.__exit__(*exc)
 
 
 def _eval_env(cfg: TrainConfig):

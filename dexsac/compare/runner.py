@@ -43,6 +43,7 @@ from dexsac.compare.report import (
 from dexsac.config import TrainConfig, load_run_config, resume_mismatches
 from dexsac.errors import DexsacError
 from dexsac.settings import check_fields, require
+from dexsac.signals import handlers
 
 # TrainConfig fields that are each run's own, not the experiment's.
 PER_RUN = ("algo", "seed", "out", "resume", "progress", "stop_at_success", "stop_at_return")
@@ -286,8 +287,9 @@ def run_local(specs: dict, workers: int, torch_threads: int, report) -> dict:
         return outcomes
     context = multiprocessing.get_context("spawn")  # fork would copy torch's threads and GL state
     queue, running = list(specs.items()), {}
-    with _sigterm_interrupts(), ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker,
-                                                    initargs=(torch_threads,)) as pool:
+    # SIGTERM raises KeyboardInterrupt here, as Ctrl-C does, so that a killed compare stops its runs in order.
+    pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker, initargs=(torch_threads,))
+    with handlers({signal.SIGTERM: _interrupt}), pool:
         try:
             while queue or running:
                 # One run per free worker, so that no run waits in the pool's queue when a stop comes.
@@ -308,21 +310,8 @@ def run_local(specs: dict, workers: int, torch_threads: int, report) -> dict:
     return outcomes
 
 
-@contextlib.contextmanager
-def _sigterm_interrupts():
-    """SIGTERM raises KeyboardInterrupt here, as Ctrl-C does, so that a killed compare stops its runs in order."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def interrupt(signum, frame):
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, interrupt)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
 
 
 def _stop_runs(running: dict) -> None:

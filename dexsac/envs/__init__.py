@@ -7,14 +7,12 @@ render, and rescales Box actions to [-1, 1] so agents never see env bounds.
 
 from __future__ import annotations
 
-import contextlib
 import difflib
 import functools
 import inspect
 import os
 import re
 import signal
-import threading
 
 import gymnasium as gym
 import numpy as np
@@ -23,6 +21,7 @@ from gymnasium.vector import AutoresetMode
 
 from dexsac.envs.pixels import PixelObservation
 from dexsac.envs.rendering import check_rendering
+from dexsac.signals import handlers
 
 VALVE_IDS = ("dexsac/ValveTurnFixed-v0", "dexsac/ValveTurnRandom-v0", "dexsac/ValveTurnRandomDynamics-v0")
 RANDOMISATION_OPTIONS = ("dynamics", "appearance")  # make_env options only the valve takes
@@ -209,22 +208,8 @@ def make_vector_env(
     fns = [functools.partial(make_env, env_id, obs, **kwargs) for _ in range(num_envs)]
     if mode == "sync":
         return gym.vector.SyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
-    with _stops_ignored():  # the workers inherit it: Ctrl-C is the training loop's to act on, not theirs
+    with handlers(dict.fromkeys((signal.SIGINT, signal.SIGTERM), signal.SIG_IGN)):  # the workers inherit it: Ctrl-C is the training loop's to act on, not theirs
         return gym.vector.AsyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
-
-
-@contextlib.contextmanager
-def _stops_ignored():
-    """SIGINT and SIGTERM ignored for the block (main thread only: elsewhere nothing changes)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, signal.SIG_DFL if handler is None else handler)
 
 
 def final_observations(next_obs, done: np.ndarray, info: dict):
