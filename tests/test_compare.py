@@ -5,7 +5,11 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import os
+import signal
 import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +37,7 @@ from dexsac.compare.runner import CompareConfig, check_compare_dir, pinned_setti
 from dexsac.config import TrainConfig
 from dexsac.errors import DexsacError
 from dexsac.evaluate import evaluate_run
+from dexsac.rundir import find_checkpoint, load_checkpoint
 from dexsac.train import train
 
 NOTEBOOK = Path(__file__).resolve().parents[1] / "notebooks" / "time_to_solve.ipynb"
@@ -382,19 +387,41 @@ def test_missing_ray_names_the_extra(tmp_path, monkeypatch):
         run_compare(tiny_config(tmp_path / "cmp", backend="ray", algos=("sac",)), {"sac": TINY_ALGOS["sac"]})
 
 
-def test_ray_backend_runs_the_same_run_function(tmp_path):
+@pytest.fixture(scope="module")
+def ray_cluster():
+    """One local Ray for the module's Ray tests: starting one, and its workers, is most of their time."""
     ray = pytest.importorskip("ray")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    try:
-        cfg = tiny_config(tmp_path / "cmp", algos=("sac",), steps=200, backend="ray")
-        run_compare(cfg, {"sac": SACConfig(**TINY_SAC)})
-    finally:
-        ray.shutdown()
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+def test_ray_backend_runs_the_same_run_function(tmp_path, ray_cluster):
+    cfg = tiny_config(tmp_path / "cmp", algos=("sac",), steps=200, backend="ray")
+    run_compare(cfg, {"sac": SACConfig(**TINY_SAC)})
     results = json.loads((tmp_path / "cmp" / "results.json").read_text())
     assert results["execution"]["backend"] == "ray" and results["execution"]["runs"] == {"sac-seed0": "trained"}
     assert results["runs"][0]["steps_to_solve"] == 200
     assert read_steps(tmp_path / "cmp" / "runs" / "sac-seed0") == [200]
 
+
+
+def test_sigterm_to_a_ray_compare_checkpoints_its_run_where_it_is(tmp_path, ray_cluster):
+    out = tmp_path / "cmp"
+    metrics = out / "runs" / "sac-seed0" / "metrics.csv"
+
+    def terminate_after_the_first_evaluation():
+        while not (metrics.exists() and len(metrics.read_text().splitlines()) > 1):
+            time.sleep(0.1)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=terminate_after_the_first_evaluation, daemon=True).start()
+    cfg = tiny_config(out, algos=("sac",), steps=50_000, eval_every=100, checkpoint_every=50_000, backend="ray")
+    with pytest.raises(KeyboardInterrupt):
+        run_compare(cfg, {"sac": SACConfig(**TINY_SAC)})
+    checkpoint = load_checkpoint(find_checkpoint(out / "runs" / "sac-seed0")[0])
+    assert 100 <= checkpoint.step < 50_000  # the stop's checkpoint: the run has no periodic one below 50k
+    assert read_steps(out / "runs" / "sac-seed0")[-1] <= checkpoint.step
 
 # ---------------------------------------------------------------------------- the notebook
 

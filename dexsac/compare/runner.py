@@ -349,22 +349,38 @@ def _execute_ray(cfg: CompareConfig, specs: dict, report) -> dict:
     remote = ray.remote(num_cpus=threads)(run_one)
     limit = cfg.workers or len(specs)
     queue, refs, outcomes = list(specs.items()), {}, {}
-    try:
-        while queue or refs:
-            while queue and len(refs) < limit:
-                key, spec = queue.pop(0)
-                refs[remote.remote(*spec)] = key
-            finished, _ = ray.wait(list(refs), num_returns=1)
-            key = refs.pop(finished[0])
-            try:
-                outcomes[key] = ray.get(finished[0])
-            except Exception as exc:  # noqa: BLE001
-                outcomes[key] = _failure(exc)
-            report(key, outcomes[key])
-    finally:
-        if started:
-            ray.shutdown()
+    with handlers({signal.SIGTERM: _interrupt}):  # as in the local pool
+        try:
+            while queue or refs:
+                while queue and len(refs) < limit:
+                    key, spec = queue.pop(0)
+                    refs[remote.remote(*spec)] = key
+                finished, _ = ray.wait(list(refs), num_returns=1)
+                key = refs.pop(finished[0])
+                try:
+                    outcomes[key] = ray.get(finished[0])
+                except Exception as exc:  # noqa: BLE001
+                    outcomes[key] = _failure(exc)
+                report(key, outcomes[key])
+        except KeyboardInterrupt:
+            _stop_ray_runs(ray, refs)
+            raise
+        finally:
+            if started:
+                ray.shutdown()
     return outcomes
+
+
+def _stop_ray_runs(ray, refs: dict) -> None:
+    """Cancel the runs; Ray raises the cancel in a running task as a SIGINT, which StopSignals turns into a stop
+    at the end of the step, with a checkpoint. Waits for them, so that ray.shutdown does not kill one mid-write."""
+    if not refs:
+        return
+    print(f"compare: stopping; {len(refs)} run(s) in progress end with a checkpoint (Ctrl-C again: at once)",
+          file=sys.stderr)
+    for ref in refs:
+        ray.cancel(ref)
+    ray.wait(list(refs), num_returns=len(refs))
 
 
 # ---------------------------------------------------------------------------- the experiment
