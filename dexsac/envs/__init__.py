@@ -208,7 +208,8 @@ def make_vector_env(
     fns = [functools.partial(make_env, env_id, obs, **kwargs) for _ in range(num_envs)]
     if mode == "sync":
         return gym.vector.SyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
-    with handlers(dict.fromkeys((signal.SIGINT, signal.SIGTERM), signal.SIG_IGN)):  # the workers inherit it: Ctrl-C is the training loop's to act on, not theirs
+    # The workers inherit the ignored stops: Ctrl-C is the training loop's to act on, not theirs.
+    with handlers(dict.fromkeys((signal.SIGINT, signal.SIGTERM), signal.SIG_IGN)):
         return gym.vector.AsyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
 
 
