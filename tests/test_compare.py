@@ -405,7 +405,6 @@ def test_ray_backend_runs_the_same_run_function(tmp_path, ray_cluster):
     assert read_steps(tmp_path / "cmp" / "runs" / "sac-seed0") == [200]
 
 
-
 def test_sigterm_to_a_ray_compare_checkpoints_its_run_where_it_is(tmp_path, ray_cluster):
     out = tmp_path / "cmp"
     metrics = out / "runs" / "sac-seed0" / "metrics.csv"
@@ -422,6 +421,7 @@ def test_sigterm_to_a_ray_compare_checkpoints_its_run_where_it_is(tmp_path, ray_
     checkpoint = load_checkpoint(find_checkpoint(out / "runs" / "sac-seed0")[0])
     assert 100 <= checkpoint.step < 50_000  # the stop's checkpoint: the run has no periodic one below 50k
     assert read_steps(out / "runs" / "sac-seed0")[-1] <= checkpoint.step
+
 
 # ---------------------------------------------------------------------------- the notebook
 

@@ -8,12 +8,12 @@ def test_handlers_are_set_for_the_block_and_the_previous_ones_restored():
     def mine(signum, frame):
         pass
 
-    before = signal.getsignal(signal.SIGTERM)
+    before, before_int = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
     with handlers({signal.SIGTERM: mine, signal.SIGINT: signal.SIG_IGN}):
         assert signal.getsignal(signal.SIGTERM) is mine
         assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN
     assert signal.getsignal(signal.SIGTERM) == before
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) == before_int
 
 
 def test_handlers_restore_after_an_exception():

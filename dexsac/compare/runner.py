@@ -314,6 +314,11 @@ def _interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
+def _announce_stop(runs: int) -> None:
+    print(f"compare: stopping; {runs} run(s) in progress end with a checkpoint (Ctrl-C again: at once)",
+          file=sys.stderr)
+
+
 def _stop_runs(running: dict) -> None:
     """Ask the workers' runs to end with a checkpoint (SIGTERM: see dexsac.train.StopSignals) and wait for them.
 
@@ -321,8 +326,7 @@ def _stop_runs(running: dict) -> None:
     """
     if not running:
         return
-    print(f"compare: stopping; {len(running)} run(s) in progress end with a checkpoint (Ctrl-C again: at once)",
-          file=sys.stderr)
+    _announce_stop(len(running))
     while not all(future.done() for future in running):
         for worker in multiprocessing.active_children():
             with contextlib.suppress(ProcessLookupError):
@@ -376,8 +380,7 @@ def _stop_ray_runs(ray, refs: dict) -> None:
     at the end of the step, with a checkpoint. Waits for them, so that ray.shutdown does not kill one mid-write."""
     if not refs:
         return
-    print(f"compare: stopping; {len(refs)} run(s) in progress end with a checkpoint (Ctrl-C again: at once)",
-          file=sys.stderr)
+    _announce_stop(len(refs))
     for ref in refs:
         ray.cancel(ref)
     ray.wait(list(refs), num_returns=len(refs))
