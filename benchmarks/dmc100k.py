@@ -13,6 +13,7 @@ published 100k scores (PUBLISHED) beside them; written to OUT/table.md and, for 
     .venv/bin/python benchmarks/dmc100k.py --encoder-filters 16 --out runs/dmc100k-f16
     .venv/bin/python benchmarks/dmc100k.py --tasks cartpole-swingup --seeds 1 --steps 4000 --eval-every 2000 \\
         --eval-episodes 2 --learning-starts 100 --out runs/dmc-smoke             # a smoke run
+    .venv/bin/python benchmarks/dmc100k.py --seeds 5 --extend                # seeds 3 and 4 join the table
     .venv/bin/python benchmarks/dmc100k.py --table-only                      # the table of the runs so far
     .venv/bin/python benchmarks/dmc100k.py --cost                            # what one run costs here, extrapolated
 
@@ -96,7 +97,7 @@ def task_compare(task: str, args, out: Path) -> CompareConfig:
         device=args.device,
     )
     return CompareConfig(algos=("sac",), seeds=args.seeds, out=str(out / task), workers=1, stop_when_solved=False,
-                         return_threshold=float(PUBLISHED["DrQ"][task][0]), train=train)
+                         return_threshold=float(PUBLISHED["DrQ"][task][0]), extend=args.extend, train=train)
 
 
 def action_repeat(cfg: CompareConfig) -> int:
@@ -113,7 +114,7 @@ def run_all(compares: list[CompareConfig], sac: SACConfig, workers: int) -> list
             out = Path(cfg.out)
             out.mkdir(parents=True, exist_ok=True)
             locks.enter_context(rundir.lock(out, "benchmarks/dmc100k.py"))
-            check_compare_dir(out, pinned_settings(cfg, {"sac": sac}))  # other settings in OUT: refused
+            check_compare_dir(out, pinned_settings(cfg, {"sac": sac}), cfg.extend)  # other settings: refused
             for (algo, seed), spec in run_specs(cfg, {"sac": sac}).items():
                 jobs.append((cfg.train.steps / action_repeat(cfg), f"{Path(cfg.out).name} seed {seed}", spec))
         jobs.sort(key=lambda job: -job[0])  # most agent steps (updates) first: the two workers finish together
@@ -385,6 +386,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
     parser.add_argument("--workers", type=int, default=2, help="runs at once (at most two on this project's machines)")
     parser.add_argument("--out", default="runs/dmc100k", help="one compare directory per task under this")
+    parser.add_argument("--extend", action="store_true",
+                        help="more --seeds (or --steps) than OUT's compare.json records: keep its runs, add the new")
     parser.add_argument("--results", default=None,
                         help="also write results.json and table.md here (default: benchmarks/results/dmc100k "
                              "for the full benchmark, else nowhere but OUT)")

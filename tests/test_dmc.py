@@ -18,6 +18,7 @@ from dexsac.agents.sac import SACConfig  # noqa: E402
 from dexsac.cli import main  # noqa: E402
 from dexsac.envs import make_env  # noqa: E402
 from dexsac.envs.dmc import PLANET_ACTION_REPEAT, parse_env_id  # noqa: E402
+from dexsac.errors import DexsacError  # noqa: E402
 
 CARTPOLE = "dmc:cartpole-swingup"  # PlaNet's action repeat 8: 125 env steps per 1000-frame episode
 
@@ -265,3 +266,23 @@ def test_benchmark_table_counts_the_goals_from_each_runs_metrics(tmp_path):
     assert "| finger-spin | 2 | 825 ± 25 | 2/2 | 901 ± 104 | 767 ± 56 | 811 ± 46 | no | yes |" in text
     assert "| walker-walk | 2 | 950 ± 0 | 1/2 |" in text and "| - | - |" in text  # not judged until every seed is in
     assert "At or above DrQ on 1 of 2 finished tasks (goal: 4 of 6); above CURL on 2 of 2 (goal: 6 of 6)." in text
+
+
+def test_benchmark_adds_seeds_to_a_task_only_with_extend(tmp_path, monkeypatch):
+    bench = load_benchmark()
+    started = []
+    monkeypatch.setattr(bench, "probe_env", lambda cfg: None)
+    monkeypatch.setattr(bench, "run_local", lambda specs, *rest: started.append(sorted(specs)))
+
+    def run(*flags):
+        args = bench.build_parser().parse_args(["--out", str(tmp_path), "--tasks", "cartpole-swingup", *flags])
+        return bench.run_all([bench.task_compare("cartpole-swingup", args, tmp_path)], SACConfig(), workers=1)
+
+    run("--seeds", "2")
+    with pytest.raises(DexsacError, match="seeds 2 -> 3.*--extend"):
+        run("--seeds", "3")
+    run("--seeds", "3", "--extend")
+    assert started == [["cartpole-swingup seed 0", "cartpole-swingup seed 1"],
+                       ["cartpole-swingup seed 0", "cartpole-swingup seed 1", "cartpole-swingup seed 2"]]
+    saved = json.loads((tmp_path / "cartpole-swingup" / "compare.json").read_text())
+    assert saved["settings"]["seeds"] == 3 and saved["extended"][0]["from_seeds"] == 2
