@@ -6,8 +6,9 @@ from 84x84 pixels with 3 frames stacked and PlaNet's action repeat, 100k env ste
 of at most two workers (one torch thread each), longest first; a rerun with the same flags continues:
 finished runs are reused, the others resume from their newest checkpoint. Then the table: the mean and
 standard deviation over seeds of the evaluation return at 100k, the compute each run took, and the
-published 100k scores (PUBLISHED) beside them; written to OUT/table.md and, for the full benchmark
-(six tasks, 100k steps, 10 episodes), to benchmarks/results/dmc100k/ (results.json, table.md).
+published 100k scores (PUBLISHED) beside them, and a panel of curves per task; written to OUT/ (table.md,
+results.json, curves.png) and, for the full benchmark (six tasks, 100k steps, 10 episodes), to
+benchmarks/results/dmc100k/ too.
 
     .venv/bin/python benchmarks/dmc100k.py                                   # dexsac's SAC defaults, 3 seeds
     .venv/bin/python benchmarks/dmc100k.py --encoder-filters 16 --out runs/dmc100k-f16
@@ -41,7 +42,7 @@ from dexsac import rundir  # noqa: E402
 from dexsac.allocator import keep_freed_memory  # noqa: E402
 from dexsac.agents.sac import SACConfig  # noqa: E402
 from dexsac.cli import _add_fields  # noqa: E402 - the SAC flags exactly as `dexsac train` spells them
-from dexsac.compare.report import read_curve, run_name  # noqa: E402
+from dexsac.compare.report import read_curve, run_name, save_png  # noqa: E402
 from dexsac.compare.runner import (  # noqa: E402
     CompareConfig,
     check_compare_dir,
@@ -240,14 +241,42 @@ def table_markdown(results: dict) -> str:
     return "\n".join(lines)
 
 
+def plot_table(results: dict, axes) -> None:
+    """One panel per task: each seed's evaluation return against frames, their mean, DrQ's and CURL's 100k scores."""
+    for ax, t in zip(axes, results["tasks"]):
+        curves = [[(s, r) for s, r in run["curve"] if r is not None] for run in t["runs"]]
+        curves = [curve for curve in curves if curve]
+        for curve in curves:
+            ax.plot(*zip(*curve), color="tab:blue", alpha=0.3, linewidth=1, marker=".")
+        steps = sorted({step for curve in curves for step, _ in curve})
+        # The mean where every seed with a curve has reached the step: fewer seeds would make it jump.
+        common = [s for s in steps if all(curve[-1][0] >= s for curve in curves)]
+        means = [statistics.fmean(dict(curve).get(s, math.nan) for curve in curves) for s in common]
+        ax.plot(common, means, color="tab:blue", linewidth=2.2, marker="o",
+                label=f"dexsac SAC (mean of {len(curves)} seed{'s' * (len(curves) != 1)})")
+        for name, colour in (("DrQ", "tab:green"), ("CURL", "tab:orange")):
+            ax.axhline(t[name][0], color=colour, linestyle="--", linewidth=1, label=f"{name} at 100k")
+        ax.set(title=f"{t['task']} (action repeat {t['action_repeat']})", xlabel="env steps (frames)",
+               ylabel="evaluation return", xlim=(0, results["settings"]["steps"]), ylim=(0, 1000))
+        ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}k")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="x-small", loc="upper left")
+    for ax in axes[len(results["tasks"]):]:
+        ax.set_visible(False)
+
+
 def write_table(results: dict, directories: list[Path]) -> None:
     text = table_markdown(results)
     print(text)
+    columns = min(3, len(results["tasks"]))
+    shape = (math.ceil(len(results["tasks"]) / columns), columns)
     for directory in directories:
         directory.mkdir(parents=True, exist_ok=True)
         rundir.write_json(directory / "results.json", results)
         rundir.write_atomic(directory / "table.md", text)
-        print(f"dmc100k: table written to {directory}/table.md and results.json", file=sys.stderr)
+        save_png(directory / "curves.png", lambda axes: plot_table(results, axes),
+                 figsize=(4.2 * shape[1], 3.4 * shape[0]), shape=shape)
+        print(f"dmc100k: table written to {directory}/table.md, results.json and curves.png", file=sys.stderr)
 
 
 # ---------------------------------------------------------------------------- the cost of one run

@@ -266,6 +266,11 @@ def test_benchmark_table_counts_the_goals_from_each_runs_metrics(tmp_path):
     assert "| finger-spin | 2 | 825 ± 25 | 2/2 | 901 ± 104 | 767 ± 56 | 811 ± 46 | no | yes |" in text
     assert "| walker-walk | 2 | 950 ± 0 | 1/2 |" in text and "| - | - |" in text  # not judged until every seed is in
     assert "At or above DrQ on 1 of 2 finished tasks (goal: 4 of 6); above CURL on 2 of 2 (goal: 6 of 6)." in text
+    bench.write_table(results, [tmp_path / "table"])
+    assert (tmp_path / "table" / "table.md").read_text() == text
+    png = (tmp_path / "table" / "curves.png").read_bytes()
+    width, height = int.from_bytes(png[16:20], "big"), int.from_bytes(png[20:24], "big")  # the IHDR chunk
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and width > 3 * height  # three tasks: one row of three panels
 
 
 def test_benchmark_adds_seeds_to_a_task_only_with_extend(tmp_path, monkeypatch):

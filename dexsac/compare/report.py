@@ -407,12 +407,13 @@ def write_curves(results: dict, path: str | os.PathLike) -> None:
     save_png(path, lambda axes: plot_curves(results, axes))
 
 
-def save_png(path: str | os.PathLike, draw, figsize=(11, 4.2)) -> None:
-    """`draw(axes)` on two side-by-side axes, saved off-screen (a bare Figure: no pyplot, no display, no backend)."""
+def save_png(path: str | os.PathLike, draw, figsize=(11, 4.2), shape=(1, 2)) -> None:
+    """`draw(axes)` on a `shape` grid of axes (a flat array; two side by side unless told), saved off-screen
+    (a bare Figure: no pyplot, no display, no backend)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=figsize, layout="constrained")
     FigureCanvasAgg(fig)
-    draw(fig.subplots(1, 2))
+    draw(np.asarray(fig.subplots(*shape, squeeze=False)).ravel())
     fig.savefig(path, dpi=110)
