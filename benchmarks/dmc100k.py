@@ -205,7 +205,8 @@ def table_markdown(results: dict) -> str:
         "",
         f"dexsac SAC from {s['image_size']}x{s['image_size']} pixels, {s['frame_stack']} frames stacked, "
         f"encoder {sac['encoder']} with {sac['encoder_filters']} filters, batch {sac['batch_size']}, "
-        f"lr {sac['lr']:g}, {sac['learning_starts']} random agent steps first, {sac['updates_per_step']:g} "
+        f"{'CrossQ critics' if sac['crossq'] else 'target critics'}, lr {sac['lr']:g}, initial temperature "
+        f"{sac['init_alpha']:g}, {sac['learning_starts']} random agent steps first, {sac['updates_per_step']:g} "
         f"update per agent step, random shift {sac['augment_pad'] if sac['augment'] else 0} px. "
         f"Return: {s['eval_episodes']} deterministic evaluation episodes at {s['steps']} env steps (frames), "
         f"mean ± std over seeds (population std). Compute: minutes per run on this machine "

@@ -266,6 +266,7 @@ def test_benchmark_table_counts_the_goals_from_each_runs_metrics(tmp_path):
     assert "| finger-spin | 2 | 825 ± 25 | 2/2 | 901 ± 104 | 767 ± 56 | 811 ± 46 | no | yes |" in text
     assert "| walker-walk | 2 | 950 ± 0 | 1/2 |" in text and "| - | - |" in text  # not judged until every seed is in
     assert "At or above DrQ on 1 of 2 finished tasks (goal: 4 of 6); above CURL on 2 of 2 (goal: 6 of 6)." in text
+    assert "CrossQ critics, lr 0.001, initial temperature 1," in text  # the settings that decide the score
     bench.write_table(results, [tmp_path / "table"])
     assert (tmp_path / "table" / "table.md").read_text() == text
     png = (tmp_path / "table" / "curves.png").read_bytes()
