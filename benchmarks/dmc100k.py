@@ -11,7 +11,7 @@ results.json, curves.png) and, for the full benchmark (six tasks, 100k steps, 10
 benchmarks/results/dmc100k/ too.
 
     .venv/bin/python benchmarks/dmc100k.py                                   # dexsac's SAC defaults, 3 seeds
-    .venv/bin/python benchmarks/dmc100k.py --encoder-filters 16 --out runs/dmc100k-f16
+    .venv/bin/python benchmarks/dmc100k.py --encoder-filters 4 --out runs/dmc100k-f4
     .venv/bin/python benchmarks/dmc100k.py --tasks cartpole-swingup --seeds 1 --steps 4000 --eval-every 2000 \\
         --eval-episodes 2 --learning-starts 100 --out runs/dmc-smoke             # a smoke run
     .venv/bin/python benchmarks/dmc100k.py --seeds 5 --extend                # seeds 3 and 4 join the table
@@ -99,6 +99,14 @@ def task_compare(task: str, args, out: Path) -> CompareConfig:
     )
     return CompareConfig(algos=("sac",), seeds=args.seeds, out=str(out / task), workers=1, stop_when_solved=False,
                          return_threshold=float(PUBLISHED["DrQ"][task][0]), extend=args.extend, train=train)
+
+
+def pixels_alone(size: int, stack: int):
+    """The observation space of a dmc: pixel env: stacked images, no joint readings."""
+    import numpy as np
+    from gymnasium import spaces
+
+    return spaces.Dict({"pixels": spaces.Box(0, 255, (size, size, 3 * stack), np.uint8)})
 
 
 def action_repeat(cfg: CompareConfig) -> int:
@@ -296,7 +304,7 @@ def measure_cost(args, sac: SACConfig, tasks: list[str]) -> None:
 
     torch.set_num_threads(args.torch_threads)
     size, stack = args.image_size or 84, args.frame_stack or 3
-    space = spaces.Dict({"pixels": spaces.Box(0, 255, (size, size, 3 * stack), np.uint8)})
+    space = pixels_alone(size, stack)
     presets = [tuple(p.split(":")) for p in args.cost_presets]
     rng = np.random.default_rng(0)
 
@@ -437,6 +445,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     keep_freed_memory()  # as `dexsac train` and compare workers run: freed batch memory reused, not faulted in
     sac = SACConfig(**{key.split(":", 1)[1]: value for key, value in vars(args).items() if key.startswith("sac:")})
+    sac = sac.resolved(pixels_alone(args.image_size or 84, args.frame_stack or 3))  # the defaults a run records
     sac.validate()
     if args.cost:
         measure_cost(args, sac, args.tasks)

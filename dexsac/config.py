@@ -163,4 +163,7 @@ def resume_mismatches(saved: TrainConfig, saved_algo, cfg: TrainConfig, algo_cfg
         if name not in RESUMABLE_CHANGES and getattr(saved, name) != getattr(cfg, name)
     ]
     now = asdict(algo_cfg)
-    return diffs + [f"{name} {value!r} -> {now[name]!r}" for name, value in asdict(saved_algo).items() if now[name] != value]
+    # A field left None takes the value the run resolved for its observation (the same env, so the same value).
+    by_observation = getattr(algo_cfg, "RESOLVED", ())
+    return diffs + [f"{name} {value!r} -> {now[name]!r}" for name, value in asdict(saved_algo).items()
+                    if now[name] != value and not (name in by_observation and now[name] is None)]

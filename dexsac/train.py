@@ -126,6 +126,7 @@ def train(cfg: TrainConfig, algo_cfg=None) -> Path:
                            **cfg.env_options())
     with contextlib.closing(envs), contextlib.closing(_eval_env(cfg)) as eval_env:
         frames = getattr(eval_env.unwrapped, "frames_per_step", 1)  # env steps (frames) per agent step
+        algo_cfg = algo_cfg.resolved(envs.single_observation_space)  # the observation's defaults, as recorded
         run_dir.mkdir(parents=True, exist_ok=True)
         with rundir.lock(run_dir, "dexsac train"), StopSignals() as stop:
             device = resolve_device(cfg.device)

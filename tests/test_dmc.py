@@ -218,6 +218,9 @@ def test_pixel_training_through_the_cli_counts_frames(tmp_path, capsys):
     config = json.loads((out / "config.json").read_text())
     assert config["train"]["image_size"] == 84 and config["train"]["frame_stack"] == 3
     assert config["env"]["observation_space"] == "Dict('pixels': Box(0, 255, (84, 84, 9), uint8))"
+    # Pixels alone: the run records the defaults it took, DrQ's critics and schedule and 16 filters at 84 px.
+    sac = config["algo_config"]
+    assert (sac["crossq"], sac["updates_per_step"], sac["init_alpha"], sac["encoder_filters"]) == (False, 1.0, 0.1, 16)
 
 
 def load_benchmark():
@@ -255,7 +258,7 @@ def test_benchmark_table_counts_the_goals_from_each_runs_metrics(tmp_path):
             run.mkdir(parents=True)
             rows = ["500,60,90,5,100,"] + ([f"1000,120,180,10,{value},"] if value is not None else [])
             (run / "metrics.csv").write_text("\n".join([columns, *rows]) + "\n")
-    results = bench.build_table(compares, SACConfig(), workers=2)
+    results = bench.build_table(compares, SACConfig().resolved(bench.pixels_alone(84, 3)), workers=2)
     rows = {t["task"]: t for t in results["tasks"]}
     cartpole = rows["cartpole-swingup"]
     assert cartpole["mean"] == pytest.approx(790) and cartpole["std"] == pytest.approx(10)
@@ -266,7 +269,8 @@ def test_benchmark_table_counts_the_goals_from_each_runs_metrics(tmp_path):
     assert "| finger-spin | 2 | 825 ± 25 | 2/2 | 901 ± 104 | 767 ± 56 | 811 ± 46 | no | yes |" in text
     assert "| walker-walk | 2 | 950 ± 0 | 1/2 |" in text and "| - | - |" in text  # not judged until every seed is in
     assert "At or above DrQ on 1 of 2 finished tasks (goal: 4 of 6); above CURL on 2 of 2 (goal: 6 of 6)." in text
-    assert "CrossQ critics, lr 0.001, initial temperature 1," in text  # the settings that decide the score
+    # The settings that decide the score, as the benchmark's pixels-alone defaults resolve them.
+    assert "encoder compact with 16 filters" in text and "target critics, lr 0.001, initial temperature 0.1," in text
     bench.write_table(results, [tmp_path / "table"])
     assert (tmp_path / "table" / "table.md").read_text() == text
     png = (tmp_path / "table" / "curves.png").read_bytes()

@@ -410,8 +410,12 @@ def test_critic_trains_the_encoder_and_the_actor_does_not(proprio, monkeypatch):
 
 def test_target_encoder_with_crossq_is_refused():
     with pytest.raises(ValueError, match="--target-encoder needs --no-crossq"):
-        SACConfig(target_encoder=True).validate()
+        SACConfig(target_encoder=True, crossq=True).validate()
+    small = {**SMALL, "crossq": None}
+    with pytest.raises(ValueError, match="--target-encoder needs --no-crossq"):  # CrossQ by default with joints
+        SAC(pixel_space(True), ACTIONS, SACConfig(**small, target_encoder=True))
     SACConfig(target_encoder=True, crossq=False).validate()
+    SAC(pixel_space(False), ACTIONS, SACConfig(**small, target_encoder=True))  # pixels alone: target critics
 
 
 @pytest.mark.parametrize("target_encoder", [False, True])

@@ -176,11 +176,17 @@ class StridedConv2d(nn.Conv2d):
 
 # Filters per conv layer of each preset (the paper's four for the CPU presets).
 PRESET_FILTERS = {"compact": 4, "paper": 4, "drq": 32}
+# From this image side up the compact preset takes more filters: 4 were too few at DMC's 84x84.
+LARGE_IMAGE, LARGE_IMAGE_FILTERS = 64, 16
 
 
-def preset_filters(encoder: str, filters: int | None) -> int | None:
-    """`filters`, or the preset's count where None (None for an unknown preset: the config reports it)."""
-    return filters if filters is not None else PRESET_FILTERS.get(encoder)
+def preset_filters(encoder: str, filters: int | None, image_size: int | None = None) -> int | None:
+    """`filters`, or the preset's count for this image side where None (None for an unknown preset)."""
+    if filters is not None:
+        return filters
+    if encoder == "compact" and image_size is not None and image_size >= LARGE_IMAGE:
+        return LARGE_IMAGE_FILTERS
+    return PRESET_FILTERS.get(encoder)
 
 
 class PaperEncoder(nn.Module):
@@ -280,7 +286,7 @@ class ObservationEncoder(nn.Module):
         if encoder not in CONV_ENCODERS:
             raise ValueError(f"unknown encoder {encoder!r}; choose one of {', '.join(CONV_ENCODERS)}")
         h, _, c = layout.pixels
-        self.conv = CONV_ENCODERS[encoder](c, h, preset_filters(encoder, filters))
+        self.conv = CONV_ENCODERS[encoder](c, h, preset_filters(encoder, filters, h))
         # NHWC: CPU conv and pool kernels run several times faster on it.
         self.conv.to(memory_format=torch.channels_last)
         dim = self.conv.repr_dim

@@ -25,8 +25,8 @@ starts a fresh rollout, as it starts fresh episodes.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
-from typing import Literal
+from dataclasses import asdict, dataclass, replace
+from typing import ClassVar, Literal
 
 import numpy as np
 import torch
@@ -35,7 +35,7 @@ from torch import nn
 
 from dexsac.agents.networks import ObservationEncoder, preset_filters
 from dexsac.settings import check_choices, check_fields, require
-from dexsac.observations import action_dim, index, to_tensor
+from dexsac.observations import action_dim, index, observation_layout, to_tensor
 
 
 @dataclass
@@ -83,13 +83,20 @@ class PPOConfig:
     encoder: Literal["compact", "paper", "drq"] = "compact"
     """Pixel encoder preset from networks.py: "compact" (CPUs), "paper" (the SAC paper's) or "drq" (GPUs)."""
     encoder_filters: int | None = None
-    """Filters per conv layer; None: the preset's (compact 4, paper 4, drq 32), recorded in config.json."""
+    """Filters per conv layer; None: the preset's for the image size (compact 4, 16 from 64 px; paper 4; drq 32)."""
     feature_dim: int = 50
     """Width of the encoder's Linear-LayerNorm-tanh projection; 0 feeds raw conv features."""
 
+    RESOLVED: ClassVar[tuple[str, ...]] = ("encoder_filters",)
+    """The fields `resolved` sets where None."""
+
     def __post_init__(self):
         self.hidden_sizes = tuple(self.hidden_sizes)
-        self.encoder_filters = preset_filters(self.encoder, self.encoder_filters)
+
+    def resolved(self, observation_space: spaces.Space) -> PPOConfig:
+        """A copy with the encoder's filters set for this observation space's image size, where None."""
+        pixels = observation_layout(observation_space).pixels
+        return replace(self, encoder_filters=preset_filters(self.encoder, self.encoder_filters, pixels and pixels[0]))
 
     def validate(self) -> None:
         check_choices(self)
@@ -323,7 +330,7 @@ class PPO:
         total_steps: int | None = None,
         frame_stack: int = 1,
     ):
-        self.config = cfg = config or PPOConfig()
+        self.config = cfg = (config or PPOConfig()).resolved(observation_space)
         cfg.validate()
         self.device = torch.device(device)
         self.observation_space = observation_space

@@ -26,8 +26,8 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import asdict, dataclass
-from typing import Literal
+from dataclasses import asdict, dataclass, replace
+from typing import ClassVar, Literal
 
 import numpy as np
 import torch
@@ -45,14 +45,19 @@ from dexsac.agents.networks import (
     random_shift,
 )
 from dexsac.settings import check_choices, check_fields, require
-from dexsac.observations import action_dim, index, to_tensor
+from dexsac.observations import action_dim, index, observation_layout, to_tensor
 from dexsac.replay import Batch, ReplayBuffer
 
 
 @dataclass
 class SACConfig:
     """SAC hyperparameters. Defaults: CrossQ critics with n-step returns at half an update per env step,
-    chosen on 5-seed time-to-solve on the valve (BENCHMARKS.md); the paper's (table 1) are noted beside."""
+    chosen on 5-seed time-to-solve on the valve (BENCHMARKS.md); the paper's (table 1) are noted beside.
+
+    Fields left None depend on the observation; `resolved` fills them in, and config.json records that.
+    From pixels alone (no joint readings: the DeepMind Control benchmark) the defaults are DrQ's: target
+    critics, one update per env step, initial temperature 0.1. CrossQ's critics did not learn there.
+    """
 
     lr: float = 1e-3
     """Adam learning rate of actor, critics (and encoder) and temperature (CrossQ's; the SAC paper's is 3e-4)."""
@@ -68,10 +73,10 @@ class SACConfig:
     """Replay buffer capacity, in transitions (at most the run's steps are allocated)."""
     learning_starts: int = 100
     """Env steps of uniformly random actions before the first update (the paper: 5000)."""
-    updates_per_step: float = 0.5
-    """Gradient steps per env step once learning has started (0.5: one every other step; the paper: 1)."""
-    init_alpha: float = 1.0
-    """Initial entropy temperature."""
+    updates_per_step: float | None = None
+    """Gradient steps per env step once learning has started; None: 0.5 (one every other step), 1 from pixels alone (the paper's, DrQ's)."""
+    init_alpha: float | None = None
+    """Initial entropy temperature; None: 1, 0.1 from pixels alone (DrQ's)."""
     autotune_alpha: bool = True
     """Learn alpha towards `target_entropy`; False keeps it at `init_alpha`."""
     target_entropy: float | None = None
@@ -83,7 +88,7 @@ class SACConfig:
     encoder: Literal["compact", "paper", "drq"] = "compact"
     """Pixel encoder preset: "compact" (CPUs: the paper's scale, strided), "paper" (the SAC paper's), "drq" (GPUs)."""
     encoder_filters: int | None = None
-    """Filters per conv layer; None: the preset's (compact 4, paper 4, drq 32), recorded in config.json."""
+    """Filters per conv layer; None: the preset's for the image size (compact 4, 16 from 64 px; paper 4; drq 32)."""
     feature_dim: int = 50
     """Width of the encoder's Linear-LayerNorm-tanh projection (SAC-AE); 0 feeds raw conv features."""
     target_encoder: bool = False
@@ -99,8 +104,8 @@ class SACConfig:
     x U(1 - s, 1 + s), hue turned by U(-s/2, s/2) (torchvision's ColorJitter(s, s, s, s/2)); 0: off."""
     precision: Literal["fp32", "bf16"] = "fp32"
     """Compute precision: "bf16" runs encoder convs and hidden layers under bfloat16 autocast (faster on AVX512-BF16/AMX CPUs and GPUs); outputs, losses and weights stay float32."""
-    crossq: bool = True
-    """CrossQ (Bhatt et al., ICLR 2024): BatchRenorm in the critics (and, with `crossq_actor_norm`, the actor), no target critics, one joint critic pass over [(s, a); (s', a')] so the batch statistics cover both halves, the s' half's Q detached as the target."""
+    crossq: bool | None = None
+    """CrossQ (Bhatt et al., ICLR 2024): BatchRenorm in the critics (and, with `crossq_actor_norm`, the actor), no target critics, one joint critic pass over [(s, a); (s', a')] so the batch statistics cover both halves, the s' half's Q detached as the target. None: on, except from pixels alone."""
     crossq_actor_norm: bool | None = None
     """With `crossq`: BatchRenorm layers in the actor too (the paper's and sb3-contrib's); it acts and draws next actions with the running statistics. None: on from state, off from pixels (on detached pixel features it diverged in 2 of 5 seeds)."""
     batch_renorm_momentum: float = 0.1
@@ -114,10 +119,28 @@ class SACConfig:
     critic_hidden_sizes: tuple[int, ...] | None = None
     """Hidden layer widths of each critic; None: `hidden_sizes` (CrossQ's paper widens them to 2048)."""
 
+    RESOLVED: ClassVar[tuple[str, ...]] = ("crossq", "updates_per_step", "init_alpha", "encoder_filters")
+    """The fields `resolved` sets where None."""
+
     def __post_init__(self):
         self.hidden_sizes = tuple(self.hidden_sizes)
         self.critic_hidden_sizes = tuple(self.critic_hidden_sizes) if self.critic_hidden_sizes else None
-        self.encoder_filters = preset_filters(self.encoder, self.encoder_filters)
+
+    def resolved(self, observation_space: spaces.Space) -> SACConfig:
+        """A copy with the fields left None set for this observation space (unchanged where they are set)."""
+        layout = observation_layout(observation_space)
+        pixels_alone = layout.pixels is not None and layout.vector_key is None
+
+        def pick(value, default, from_pixels_alone):
+            return value if value is not None else (from_pixels_alone if pixels_alone else default)
+
+        return replace(
+            self,
+            crossq=pick(self.crossq, True, False),
+            updates_per_step=pick(self.updates_per_step, 0.5, 1.0),
+            init_alpha=pick(self.init_alpha, 1.0, 0.1),
+            encoder_filters=preset_filters(self.encoder, self.encoder_filters, layout.pixels and layout.pixels[0]),
+        )
 
     def validate(self) -> None:
         check_choices(self)
@@ -165,7 +188,7 @@ class SAC:
         total_steps: int | None = None,
         frame_stack: int = 1,
     ):
-        self.config = cfg = config or SACConfig()
+        self.config = cfg = (config or SACConfig()).resolved(observation_space)
         cfg.validate()
         self.device = torch.device(device)
         self.observation_space, self.action_space = observation_space, action_space
