@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 
 import numpy as np
@@ -406,6 +407,43 @@ def test_critic_trains_the_encoder_and_the_actor_does_not(proprio, monkeypatch):
     agent.learn(batch)  # critic step only
     assert changed(before_encoder, agent.encoder) and changed(before_critic, agent.critic)
     assert not changed(before_actor, agent.actor)
+
+
+def test_a_config_resolves_its_defaults_by_observation_and_reads_back_the_same():
+    from dexsac.agents.ppo import PPOConfig
+    from dexsac.settings import config_from_dict
+
+    def picked(config, space):
+        r = config.resolved(space)
+        return r.crossq, r.updates_per_step, r.init_alpha, r.encoder_filters
+
+    state = spaces.Box(-np.inf, np.inf, (27,), np.float32)
+    # State, and the valve's pixels with joint readings: CrossQ at half an update per step, 4 filters at 32 px.
+    assert picked(SACConfig(), state) == (True, 0.5, 1.0, 4)
+    assert picked(SACConfig(), pixel_space(True, 32)) == (True, 0.5, 1.0, 4)
+    # Pixels alone (DMC): DrQ's target critics, one update per step, alpha 0.1; 16 filters from 64 px.
+    assert picked(SACConfig(), pixel_space(False, 84)) == (False, 1.0, 0.1, 16)
+    assert picked(SACConfig(), pixel_space(False, 32)) == (False, 1.0, 0.1, 4)
+    assert picked(SACConfig(), pixel_space(True, 84)) == (True, 0.5, 1.0, 16)
+    # A setting given is kept; only the fields left None follow the observation.
+    assert picked(SACConfig(crossq=True, encoder_filters=8), pixel_space(False, 84)) == (True, 1.0, 0.1, 8)
+    assert SACConfig(encoder="drq").resolved(pixel_space(False, 84)).encoder_filters == 32
+    assert PPOConfig().resolved(pixel_space(True, 84)).encoder_filters == 16
+    assert PPOConfig().resolved(pixel_space(True, 32)).encoder_filters == 4
+    resolved = SACConfig().resolved(pixel_space(False, 84))
+    assert resolved.resolved(pixel_space(True, 32)) == resolved  # once resolved, it stays as recorded
+    assert config_from_dict(SACConfig, dataclasses.asdict(resolved)) == resolved
+    assert config_from_dict(PPOConfig, dataclasses.asdict(PPOConfig(encoder_filters=6))).encoder_filters == 6
+
+
+def test_a_run_resolved_for_its_observation_matches_the_defaults_it_was_asked_with():
+    from dexsac.config import TrainConfig, resume_mismatches
+
+    cfg = TrainConfig(env="dexsac/ValveTurnFixed-v0")
+    saved = SACConfig().resolved(pixel_space(False, 84))
+    assert resume_mismatches(cfg, saved, cfg, SACConfig()) == []  # None: what the run resolved
+    assert resume_mismatches(cfg, saved, cfg, SACConfig(crossq=True)) == ["crossq False -> True"]
+    assert resume_mismatches(cfg, SACConfig(target_entropy=-3.0), cfg, SACConfig()) == ["target_entropy -3.0 -> None"]
 
 
 def test_target_encoder_with_crossq_is_refused():

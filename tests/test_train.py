@@ -9,7 +9,6 @@ import shutil
 import signal
 
 import gymnasium as gym
-from gymnasium import spaces
 import numpy as np
 import pytest
 
@@ -101,50 +100,6 @@ def test_resume_with_changed_settings_is_refused(run_dir, tmp_path):
     shutil.copytree(run_dir, copy)
     with pytest.raises(DexsacError, match="batch_size 32 -> 64"):
         train(*tiny(copy, steps=400, resume=True, batch_size=64))
-
-
-def _pixels(size: int, proprio: bool) -> spaces.Dict:
-    parts = {"pixels": spaces.Box(0, 255, (size, size, 9), np.uint8)}
-    if proprio:
-        parts["proprio"] = spaces.Box(-np.inf, np.inf, (18,), np.float32)
-    return spaces.Dict(parts)
-
-
-def test_a_config_resolves_its_defaults_by_observation_and_reads_back_the_same():
-    from dexsac.agents.ppo import PPOConfig
-    from dexsac.settings import config_from_dict
-
-    def picked(config, space):
-        r = config.resolved(space)
-        return r.crossq, r.updates_per_step, r.init_alpha, r.encoder_filters
-
-    state = spaces.Box(-np.inf, np.inf, (27,), np.float32)
-    # State, and the valve's pixels with joint readings: CrossQ at half an update per step, 4 filters at 32 px.
-    assert picked(SACConfig(), state) == (True, 0.5, 1.0, 4)
-    assert picked(SACConfig(), _pixels(32, proprio=True)) == (True, 0.5, 1.0, 4)
-    # Pixels alone (DMC): DrQ's target critics, one update per step, alpha 0.1; 16 filters from 64 px.
-    assert picked(SACConfig(), _pixels(84, proprio=False)) == (False, 1.0, 0.1, 16)
-    assert picked(SACConfig(), _pixels(32, proprio=False)) == (False, 1.0, 0.1, 4)
-    assert picked(SACConfig(), _pixels(84, proprio=True)) == (True, 0.5, 1.0, 16)
-    # A setting given is kept; only the fields left None follow the observation.
-    assert picked(SACConfig(crossq=True, encoder_filters=8), _pixels(84, proprio=False)) == (True, 1.0, 0.1, 8)
-    assert SACConfig(encoder="drq").resolved(_pixels(84, proprio=False)).encoder_filters == 32
-    assert PPOConfig().resolved(_pixels(84, proprio=True)).encoder_filters == 16
-    assert PPOConfig().resolved(_pixels(32, proprio=True)).encoder_filters == 4
-    resolved = SACConfig().resolved(_pixels(84, proprio=False))
-    assert resolved.resolved(_pixels(32, proprio=True)) == resolved  # once resolved, it stays as recorded
-    assert config_from_dict(SACConfig, dataclasses.asdict(resolved)) == resolved
-    assert config_from_dict(PPOConfig, dataclasses.asdict(PPOConfig(encoder_filters=6))).encoder_filters == 6
-
-
-def test_a_run_resolved_for_its_observation_matches_the_defaults_it_was_asked_with():
-    from dexsac.config import resume_mismatches
-
-    cfg = TrainConfig(env="dexsac/ValveTurnFixed-v0")
-    saved = SACConfig().resolved(_pixels(84, proprio=False))
-    assert resume_mismatches(cfg, saved, cfg, SACConfig()) == []  # None: what the run resolved
-    assert resume_mismatches(cfg, saved, cfg, SACConfig(crossq=True)) == ["crossq False -> True"]
-    assert resume_mismatches(cfg, SACConfig(target_entropy=-3.0), cfg, SACConfig()) == ["target_entropy -3.0 -> None"]
 
 
 def test_a_run_of_another_format_is_refused_in_one_line(run_dir, tmp_path):
