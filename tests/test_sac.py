@@ -388,25 +388,45 @@ def test_alpha_moves_toward_target_entropy():
     torch.testing.assert_close(agent.log_alpha.detach(), log_alpha.detach())
 
 
+@pytest.mark.parametrize("actor_trunk", [False, True], ids=["shared-projection", "actor-trunk"])
 @pytest.mark.parametrize("proprio", [False, True])
-def test_critic_trains_the_encoder_and_the_actor_does_not(proprio, monkeypatch):
+def test_critic_trains_the_encoder_and_the_actor_does_not(proprio, actor_trunk, monkeypatch):
     space = pixel_space(proprio)
-    agent = SAC(space, ACTIONS, SACConfig(**SMALL))
+    agent = SAC(space, ACTIONS, SACConfig(**SMALL, actor_trunk=actor_trunk))
+    assert (agent.actor_trunk is not None) == actor_trunk
+    actor = torch.nn.ModuleList([agent.actor] + ([agent.actor_trunk] if actor_trunk else []))
     batch = random_batch(space)
 
-    before_encoder, before_actor = params(agent.encoder), params(agent.actor)
+    before_encoder, before_actor = params(agent.encoder), params(actor)
     monkeypatch.setattr(agent, "update_critic", lambda batch, features=None: {})
     agent.learn(batch)  # actor and alpha steps only
     assert changed(before_actor, agent.actor)
+    if actor_trunk:  # the actor loss trains its own projection, and only that
+        assert changed(before_actor[-4:], agent.actor_trunk)
     assert not changed(before_encoder, agent.encoder)
     assert all(p.grad is None for p in agent.encoder.parameters())
     monkeypatch.undo()
 
-    before_encoder, before_actor, before_critic = params(agent.encoder), params(agent.actor), params(agent.critic)
-    monkeypatch.setattr(agent, "update_actor", lambda features: {"entropy": 0.0})
+    before_encoder, before_actor, before_critic = params(agent.encoder), params(actor), params(agent.critic)
+    monkeypatch.setattr(agent, "update_actor", lambda features, actor_features=None: {"entropy": 0.0})
     agent.learn(batch)  # critic step only
     assert changed(before_encoder, agent.encoder) and changed(before_critic, agent.critic)
-    assert not changed(before_actor, agent.actor)
+    assert not changed(before_actor, actor)
+
+
+def test_the_actor_trunk_is_what_the_policy_reads():
+    space = pixel_space(False)
+    agent = SAC(space, ACTIONS, SACConfig(**SMALL, actor_trunk=True))
+    obs = batch_of_one(space.sample())
+    before = agent.act(obs, deterministic=True)
+    with torch.no_grad():
+        agent.encoder.project[0].weight.mul_(3.0)  # the critics' projection: not the actor's input
+    assert np.array_equal(agent.act(obs, deterministic=True), before)
+    with torch.no_grad():
+        agent.actor_trunk[0].weight.mul_(3.0)
+    assert not np.array_equal(agent.act(obs, deterministic=True), before)
+    # From state there is no conv output to project: the flag leaves the actor as it is.
+    assert SAC(spaces.Box(-1, 1, (4,), np.float32), ACTIONS, SACConfig(**SMALL, actor_trunk=True)).actor_trunk is None
 
 
 def test_a_config_resolves_its_defaults_by_observation_and_reads_back_the_same():
@@ -513,7 +533,8 @@ def test_update_runs_and_losses_are_finite(space, precision):
     assert np.array_equal(agent.act(obs, deterministic=True), agent.act(obs, deterministic=True))
 
 
-@pytest.mark.parametrize("settings", [SMALL, CROSSQ], ids=["target-critics", "crossq"])
+@pytest.mark.parametrize("settings", [SMALL, CROSSQ, {**SMALL, "actor_trunk": True}],
+                         ids=["target-critics", "crossq", "actor-trunk"])
 def test_state_dict_round_trip_restores_behaviour(settings):
     space = pixel_space(True)
     config = SACConfig(**settings)
@@ -521,6 +542,7 @@ def test_state_dict_round_trip_restores_behaviour(settings):
     for _ in range(3):
         agent.learn(random_batch(space))
     assert ("target_critic" in agent.state_dict()) == (not config.crossq)
+    assert ("actor_trunk" in agent.state_dict()) == config.actor_trunk
     restored = SAC(space, ACTIONS, config)
     restored.load_state_dict(copy.deepcopy(agent.state_dict()))
     obs = batch_of_one(space.sample())

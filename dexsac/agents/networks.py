@@ -264,7 +264,7 @@ class ObservationEncoder(nn.Module):
 
     - Box: the float vector, flattened (no parameters).
     - Dict {"pixels", optional "proprio"}: conv net on obs/255 - 0.5, then (if `feature_dim`)
-      Linear -> LayerNorm -> tanh as in SAC-AE, then proprio appended. `bf16`: convs and
+      Linear -> LayerNorm -> tanh as in SAC-AE (`trunk`), then proprio appended. `bf16`: convs and
       projection under bfloat16 autocast; the features are float32.
     """
 
@@ -290,24 +290,38 @@ class ObservationEncoder(nn.Module):
         # NHWC: CPU conv and pool kernels run several times faster on it.
         self.conv.to(memory_format=torch.channels_last)
         dim = self.conv.repr_dim
-        if feature_dim:
-            self.project = nn.Sequential(nn.Linear(dim, feature_dim), nn.LayerNorm(feature_dim), nn.Tanh())
-            dim = feature_dim
-        else:
-            self.project = nn.Identity()
+        self.conv_dim = dim
+        self.project = trunk(dim, feature_dim)
+        dim = feature_dim or dim
         self.proprio_dim = int(math.prod(layout.vector_shape)) if layout.vector_key == "proprio" else 0
         self.out_dim = dim + self.proprio_dim
 
     def forward(self, obs: torch.Tensor | dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.encode(obs)[0]
+
+    def encode(self, obs, head: nn.Module | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The features, and a second head's: `head` over the detached conv output (an actor's own
+        trunk), or the features detached where `head` is None or the observation has no pixels."""
         if not self.pixels:
-            return obs.float().flatten(1)
+            features = obs.float().flatten(1)
+            return features, features.detach()
         # .contiguous is a no-op for to_tensor's batches; .float() keeps the layout.
         pixels = preprocess_pixels(obs["pixels"].contiguous(memory_format=torch.channels_last))
         with hidden_autocast(pixels.device, self.bf16):  # convs and projection; LayerNorm runs in float32
-            features = self.project(self.conv(pixels)).float()
+            conv = self.conv(pixels)
+            features = self.project(conv).float()
+            second = features.detach() if head is None else head(conv.detach()).float()
         if self.proprio_dim:
-            features = torch.cat([features, obs["proprio"].float().flatten(1)], dim=1)
-        return features
+            proprio = obs["proprio"].float().flatten(1)
+            features, second = torch.cat([features, proprio], dim=1), torch.cat([second, proprio], dim=1)
+        return features, second
+
+
+def trunk(in_dim: int, feature_dim: int) -> nn.Module:
+    """SAC-AE's projection of conv features: Linear -> LayerNorm -> tanh; the identity where `feature_dim` is 0."""
+    if not feature_dim:
+        return nn.Identity()
+    return nn.Sequential(nn.Linear(in_dim, feature_dim), nn.LayerNorm(feature_dim), nn.Tanh())
 
 
 # ----------------------------------------------------------------------------- actor

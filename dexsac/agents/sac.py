@@ -1,7 +1,8 @@
 """Soft Actor-Critic (Haarnoja et al. 2018, "SAC Algorithms and Applications"), from state or pixels.
 
 Pixels follow the SAC-AE / DrQ routing: one encoder is shared by actor and critics, the
-critic loss alone trains it, and the actor sees detached features. The next observation's
+critic loss alone trains it, and the actor sees detached features (with `actor_trunk`, the
+detached conv output through its own projection, as DrQ's and DrQ-v2's actors). The next observation's
 features come from the online encoder, the features the next action is drawn from (DrQ-v2);
 without CrossQ, `target_encoder=True` gives the target critics a Polyak-averaged copy of the
 encoder instead (SAC-AE, DrQ). Proprioception is appended after the encoder.
@@ -43,6 +44,7 @@ from dexsac.agents.networks import (
     preset_filters,
     random_colour,
     random_shift,
+    trunk,
 )
 from dexsac.settings import check_choices, check_fields, require
 from dexsac.observations import action_dim, index, observation_layout, to_tensor
@@ -91,6 +93,9 @@ class SACConfig:
     """Filters per conv layer; None: the preset's for the image size (compact 4, 16 from 64 px; paper 4; drq 32)."""
     feature_dim: int = 50
     """Width of the encoder's Linear-LayerNorm-tanh projection (SAC-AE); 0 feeds raw conv features."""
+    actor_trunk: bool = False
+    """From pixels: the actor reads the detached conv output through its own projection, which the actor loss
+    trains (DrQ's and DrQ-v2's actors); off: it reads the critics' projected features, detached."""
     target_encoder: bool = False
     """Target critics read a Polyak-averaged copy of the encoder (SAC-AE, DrQ); off: the online encoder's next-obs features (DrQ-v2)."""
     encoder_tau: float = 0.05
@@ -203,7 +208,7 @@ class SAC:
         adam = dict(lr=cfg.lr, fused=True, betas=(cfg.adam_beta1, 0.999))
         # The encoder belongs to the critic's optimiser: only the critic loss trains it.
         self.critic_optimizer = torch.optim.Adam([*self.critic.parameters(), *self.encoder.parameters()], **adam)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), **adam)
+        self.actor_optimizer = torch.optim.Adam([*self.actor.parameters(), *self._actor_trunk_parameters()], **adam)
         self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=cfg.lr, fused=True)
         self.num_updates = 0
 
@@ -225,6 +230,10 @@ class SAC:
         norm_actor = cfg.crossq and (cfg.crossq_actor_norm if cfg.crossq_actor_norm is not None else not self.pixels)
         actor_norm = (lambda n: BatchRenorm(n, **brn)) if norm_actor else None
         self.actor = Actor(feat, self.action_dim, cfg.hidden_sizes, bf16=bf16, norm=actor_norm).to(self.device)
+        # The actor's own projection of the conv output (its optimiser's, saved as "actor_trunk").
+        self.actor_trunk = (
+            trunk(self.encoder.conv_dim, cfg.feature_dim).to(self.device) if self.pixels and cfg.actor_trunk else None
+        )
         critic_hidden = cfg.critic_hidden_sizes or cfg.hidden_sizes
         self.critic = TwinQ(feat + self.action_dim, critic_hidden, bf16=bf16, batch_renorm=brn).to(self.device)
         # CrossQ has no target critics: the joint pass's s' half is the target.
@@ -236,6 +245,9 @@ class SAC:
         # an update switches them to training mode for the passes whose batch statistics they learn from.
         self._actor_norms, self._critic_norms = batch_renorm_layers(self.actor), batch_renorm_layers(self.critic)
         _set_training(self._actor_norms + self._critic_norms, False)
+
+    def _actor_trunk_parameters(self) -> list[nn.Parameter]:
+        return [] if self.actor_trunk is None else list(self.actor_trunk.parameters())
 
     @property
     def alpha(self) -> torch.Tensor:
@@ -249,7 +261,7 @@ class SAC:
         if not deterministic and self.transitions < self.config.learning_starts:
             return self.rng.uniform(-1.0, 1.0, (n, *self.action_shape)).astype(np.float32)
         with torch.inference_mode():
-            features = self.encoder(to_tensor(obs, self.device))
+            _, features = self.encoder.encode(to_tensor(obs, self.device), self.actor_trunk)
             action = self.actor.deterministic(features) if deterministic else self.actor.sample(features)[0]
         return action.cpu().numpy().reshape(n, *self.action_shape)
 
@@ -298,11 +310,12 @@ class SAC:
             next_obs=self._augment(_to(batch.next_obs, device)),
             not_done=not_done.to(device),
         )
-        features = self.encoder(batch.obs)  # encoded once: grads for the critic, detached for the actor
+        # Encoded once: the critics' features with grads, the actor's detached (or through its own trunk).
+        features, actor_features = self.encoder.encode(batch.obs, self.actor_trunk)
         metrics = self.update_critic(batch, features)
         self.num_updates += 1
         if self.num_updates % self.config.actor_update_every == 0:
-            metrics |= self.update_actor(features.detach())
+            metrics |= self.update_actor(features.detach(), actor_features)
             if self.config.autotune_alpha:
                 metrics |= self.update_alpha(metrics["entropy"])
         if self.target_critic is not None and self.num_updates % self.config.target_update_every == 0:
@@ -320,8 +333,8 @@ class SAC:
         critics' own from the joint pass (`_joint_pass_q`).
         """
         with torch.no_grad():
-            next_features = self.encoder(batch.next_obs)
-            next_action, next_log_prob = self.actor.sample(next_features)
+            next_features, next_actor_features = self.encoder.encode(batch.next_obs, self.actor_trunk)
+            next_action, next_log_prob = self.actor.sample(next_actor_features)
         read_q = self._joint_pass_q if self.config.crossq else self._target_critic_q
         q, next_q = read_q(batch, features, next_features, next_action)  # (2, B) each, next_q without gradient
         with torch.no_grad():
@@ -353,14 +366,16 @@ class SAC:
         _set_training(self._critic_norms, False)
         return q_all[:, :n], q_all[:, n:].detach()
 
-    def update_actor(self, features: torch.Tensor) -> dict[str, float]:
+    def update_actor(self, features: torch.Tensor, actor_features: torch.Tensor | None = None) -> dict[str, float]:
         """Reparameterised policy step on (detached) features; the critics are held fixed.
+
+        `actor_features` (default: `features`) are what the actor reads: its own trunk's, with `actor_trunk`.
 
         With CrossQ the actor's BatchRenorm layers learn from this batch (training mode); the
         critics read theirs in eval mode (running statistics), as in sb3-contrib.
         """
         _set_training(self._actor_norms, True)
-        action, log_prob = self.actor.sample(features)
+        action, log_prob = self.actor.sample(features if actor_features is None else actor_features)
         _set_training(self._actor_norms, False)
         # Frozen critic weights: gradients flow through Q to the action only, saving their weight grads.
         self.critic.requires_grad_(False)
@@ -405,6 +420,8 @@ class SAC:
             state["target_critic"] = self.target_critic.state_dict()
         if self.target_encoder is not None:
             state["target_encoder"] = self.target_encoder.state_dict()
+        if self.actor_trunk is not None:
+            state["actor_trunk"] = self.actor_trunk.state_dict()
         if self.buffer is not None:
             state["replay"] = self.buffer.state_dict()
         return state
@@ -417,6 +434,8 @@ class SAC:
             self.target_critic.load_state_dict(state["target_critic"])
         if self.target_encoder is not None:
             self.target_encoder.load_state_dict(state["target_encoder"])
+        if self.actor_trunk is not None:
+            self.actor_trunk.load_state_dict(state["actor_trunk"])
         with torch.no_grad():
             self.log_alpha.copy_(torch.as_tensor(state["log_alpha"]))
         self.critic_optimizer.load_state_dict(state["critic_optimizer"])
