@@ -94,8 +94,8 @@ class SACConfig:
     feature_dim: int = 50
     """Width of the encoder's Linear-LayerNorm-tanh projection (SAC-AE); 0 feeds raw conv features."""
     actor_trunk: bool = False
-    """From pixels: the actor reads the detached conv output through its own projection, which the actor loss
-    trains (DrQ's and DrQ-v2's actors); off: it reads the critics' projected features, detached."""
+    """From pixels: the actor reads the detached conv output through its own projection, which the actor
+    loss trains (DrQ's and DrQ-v2's actors); off: it reads the critics' projected features, detached."""
     target_encoder: bool = False
     """Target critics read a Polyak-averaged copy of the encoder (SAC-AE, DrQ); off: the online encoder's next-obs features (DrQ-v2)."""
     encoder_tau: float = 0.05
@@ -208,7 +208,8 @@ class SAC:
         adam = dict(lr=cfg.lr, fused=True, betas=(cfg.adam_beta1, 0.999))
         # The encoder belongs to the critic's optimiser: only the critic loss trains it.
         self.critic_optimizer = torch.optim.Adam([*self.critic.parameters(), *self.encoder.parameters()], **adam)
-        self.actor_optimizer = torch.optim.Adam([*self.actor.parameters(), *self._actor_trunk_parameters()], **adam)
+        actor_trunk = self.actor_trunk.parameters() if self.actor_trunk is not None else ()
+        self.actor_optimizer = torch.optim.Adam([*self.actor.parameters(), *actor_trunk], **adam)
         self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=cfg.lr, fused=True)
         self.num_updates = 0
 
@@ -245,9 +246,6 @@ class SAC:
         # an update switches them to training mode for the passes whose batch statistics they learn from.
         self._actor_norms, self._critic_norms = batch_renorm_layers(self.actor), batch_renorm_layers(self.critic)
         _set_training(self._actor_norms + self._critic_norms, False)
-
-    def _actor_trunk_parameters(self) -> list[nn.Parameter]:
-        return [] if self.actor_trunk is None else list(self.actor_trunk.parameters())
 
     @property
     def alpha(self) -> torch.Tensor:
