@@ -398,11 +398,12 @@ def test_critic_trains_the_encoder_and_the_actor_does_not(proprio, actor_trunk, 
     batch = random_batch(space)
 
     before_encoder, before_actor = params(agent.encoder), params(actor)
+    before_trunk = params(agent.actor_trunk) if actor_trunk else None
     monkeypatch.setattr(agent, "update_critic", lambda batch, features=None: {})
     agent.learn(batch)  # actor and alpha steps only
     assert changed(before_actor, agent.actor)
     if actor_trunk:  # the actor loss trains its own projection, and only that
-        assert changed(before_actor[-4:], agent.actor_trunk)
+        assert changed(before_trunk, agent.actor_trunk)
     assert not changed(before_encoder, agent.encoder)
     assert all(p.grad is None for p in agent.encoder.parameters())
     monkeypatch.undo()

@@ -290,7 +290,6 @@ class ObservationEncoder(nn.Module):
         # NHWC: CPU conv and pool kernels run several times faster on it.
         self.conv.to(memory_format=torch.channels_last)
         dim = self.conv.repr_dim
-        self.conv_dim = dim
         self.project = trunk(dim, feature_dim)
         dim = feature_dim or dim
         self.proprio_dim = int(math.prod(layout.vector_shape)) if layout.vector_key == "proprio" else 0

@@ -232,9 +232,9 @@ class SAC:
         actor_norm = (lambda n: BatchRenorm(n, **brn)) if norm_actor else None
         self.actor = Actor(feat, self.action_dim, cfg.hidden_sizes, bf16=bf16, norm=actor_norm).to(self.device)
         # The actor's own projection of the conv output (its optimiser's, saved as "actor_trunk").
-        self.actor_trunk = (
-            trunk(self.encoder.conv_dim, cfg.feature_dim).to(self.device) if self.pixels and cfg.actor_trunk else None
-        )
+        self.actor_trunk = None
+        if self.pixels and cfg.actor_trunk:
+            self.actor_trunk = trunk(self.encoder.conv.repr_dim, cfg.feature_dim).to(self.device)
         critic_hidden = cfg.critic_hidden_sizes or cfg.hidden_sizes
         self.critic = TwinQ(feat + self.action_dim, critic_hidden, bf16=bf16, batch_renorm=brn).to(self.device)
         # CrossQ has no target critics: the joint pass's s' half is the target.
@@ -308,11 +308,12 @@ class SAC:
             next_obs=self._augment(_to(batch.next_obs, device)),
             not_done=not_done.to(device),
         )
-        # Encoded once: the critics' features with grads, the actor's detached (or through its own trunk).
-        features, actor_features = self.encoder.encode(batch.obs, self.actor_trunk)
+        actor_steps = (self.num_updates + 1) % self.config.actor_update_every == 0
+        # Encoded once: the critics' features with grads, the actor's detached (or, on its steps, through its trunk).
+        features, actor_features = self.encoder.encode(batch.obs, self.actor_trunk if actor_steps else None)
         metrics = self.update_critic(batch, features)
         self.num_updates += 1
-        if self.num_updates % self.config.actor_update_every == 0:
+        if actor_steps:
             metrics |= self.update_actor(features.detach(), actor_features)
             if self.config.autotune_alpha:
                 metrics |= self.update_alpha(metrics["entropy"])
