@@ -210,8 +210,8 @@ KINDS = {
     "init_alpha": "positive", "autotune_alpha": "bool", "target_entropy": "finite", "actor_update_every": "positive_int",
     "target_update_every": "positive_int", "encoder": "choice", "encoder_filters": "positive_int",
     "feature_dim": "non_negative_int", "actor_trunk": "bool", "target_encoder": "bool", "encoder_tau": "fraction",
-    "augment": "bool", "augment_pad": "non_negative_int", "augment_colour": "unit", "precision": "choice",
-    "crossq": "bool", "crossq_actor_norm": "bool", "batch_renorm_momentum": "fraction",
+    "augment": "bool", "augment_pad": "non_negative_int", "augment_colour": "unit", "augment_copies": "positive_int",
+    "precision": "choice", "crossq": "bool", "crossq_actor_norm": "bool", "batch_renorm_momentum": "fraction",
     "batch_renorm_warmup": "non_negative_int", "adam_beta1": "beta",
     "n_step": "positive_int", "critic_hidden_sizes": "widths",
     # PPO

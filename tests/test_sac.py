@@ -477,6 +477,70 @@ def test_target_encoder_with_crossq_is_refused():
     SAC(pixel_space(False), ACTIONS, SACConfig(**small, target_encoder=True))  # pixels alone: target critics
 
 
+def test_augmented_copies_share_one_target_the_mean_over_their_next_observations():
+    space = pixel_space(True)
+    agent = SAC(space, ACTIONS, SACConfig(**SMALL, augment_copies=2))
+    one = random_batch(space, 8)
+    other = random_batch(space, 8)  # the second copy: other pixels of the same transitions
+    batch = Batch(
+        {k: torch.cat([one.obs[k], other.obs[k]]) for k in one.obs}, one.action.repeat(2, 1), one.reward.repeat(2),
+        {k: torch.cat([one.next_obs[k], other.next_obs[k]]) for k in one.next_obs}, one.not_done.repeat(2),
+    )
+    with torch.no_grad():
+        torch.manual_seed(7)
+        next_action, next_log_prob = agent.actor.sample(agent.encoder(batch.next_obs))
+        next_q = agent.target_critic(agent.encoder(batch.next_obs), next_action).min(dim=0).values
+        y = batch.reward + agent.config.gamma * batch.not_done * (next_q - agent.alpha * next_log_prob)
+        q = agent.critic(agent.encoder(batch.obs), batch.action)
+        shared = y.view(2, 8).mean(dim=0).repeat(2)
+        expected = (q - shared).pow(2).mean(dim=1).sum().item()
+        assert expected != pytest.approx((q - y).pow(2).mean(dim=1).sum().item(), rel=1e-3)  # the mean matters
+    torch.manual_seed(7)
+    assert agent.update_critic(batch, agent.encoder(batch.obs))["critic_loss"] == pytest.approx(expected, rel=1e-6)
+
+
+def test_learn_augments_each_copy_of_the_batch_on_its_own(monkeypatch):
+    import dexsac.agents.sac as sac_module
+
+    space = pixel_space(True)
+    agent = SAC(space, ACTIONS, SACConfig(**SMALL, augment_copies=2))
+    batch = random_batch(space)
+    shifted, seen = [], {}
+    real_shift = sac_module.random_shift
+
+    def shift(pixels, pad):
+        shifted.append(pixels)
+        return real_shift(pixels, pad)
+
+    def update_critic(batch, features):
+        seen.update(batch=batch, features=features)
+        return {}
+
+    monkeypatch.setattr(sac_module, "random_shift", shift)
+    monkeypatch.setattr(agent, "update_critic", update_critic)
+    agent.learn(batch)
+    assert [p.shape[0] for p in shifted] == [32, 32]  # obs and next_obs, each two copies of 16
+    for pixels, original in zip(shifted, (batch.obs["pixels"], batch.next_obs["pixels"])):
+        assert torch.equal(pixels[:16], original) and torch.equal(pixels[16:], original)
+    got = seen["batch"]
+    assert seen["features"].shape[0] == 32
+    assert torch.equal(got.action, batch.action.repeat(2, 1)) and torch.equal(got.reward, batch.reward.repeat(2))
+    assert torch.equal(got.not_done, batch.not_done.repeat(2))
+    assert torch.equal(got.obs["proprio"], batch.obs["proprio"].repeat(2, 1))
+    # Independent shifts: some image's two copies differ (16 images all drawing the same of 81 shifts: ~1e-30).
+    assert not torch.equal(got.obs["pixels"][:16], got.obs["pixels"][16:])
+    # From state there is nothing to augment: one copy.
+    assert SAC(spaces.Box(-1, 1, (4,), np.float32), ACTIONS, SACConfig(**SMALL, augment_copies=2)).copies == 1
+
+
+def test_augmented_copies_without_an_augmentation_are_refused():
+    with pytest.raises(ValueError, match="--augment-copies 2 needs an augmentation"):
+        SACConfig(augment_copies=2, augment=False).validate()
+    with pytest.raises(ValueError, match="--augment-copies 2 needs an augmentation"):
+        SACConfig(augment_copies=2, augment_pad=0).validate()
+    SACConfig(augment_copies=2, augment=False, augment_colour=0.2).validate()
+
+
 @pytest.mark.parametrize("target_encoder", [False, True])
 def test_target_critics_read_the_online_encoder_or_its_polyak_copy(target_encoder):
     space = pixel_space(True)

@@ -5,7 +5,8 @@ critic loss alone trains it, and the actor sees detached features (with `actor_t
 detached conv output through its own projection, as DrQ's and DrQ-v2's actors). The next observation's
 features come from the online encoder, the features the next action is drawn from (DrQ-v2);
 without CrossQ, `target_encoder=True` gives the target critics a Polyak-averaged copy of the
-encoder instead (SAC-AE, DrQ). Proprioception is appended after the encoder.
+encoder instead (SAC-AE, DrQ). Proprioception is appended after the encoder. `augment_copies` is
+DrQ's K = M: the batch under several augmentations, each transition's target the mean over its copies.
 
 The loop, as the harness (dexsac/train.py) drives it:
     act      -> uniform random actions for `learning_starts` steps, then a ~ pi(.|s)
@@ -107,6 +108,9 @@ class SACConfig:
     augment_colour: float = 0.0
     """Colour augmentation of obs and next_obs pixels in updates, per image: brightness, contrast and saturation
     x U(1 - s, 1 + s), hue turned by U(-s/2, s/2) (torchvision's ColorJitter(s, s, s, s/2)); 0: off."""
+    augment_copies: int = 1
+    """From pixels: each update's batch under this many independent augmentations; the critic loss spans them
+    all, and each transition's target is the mean over its copies' (DrQ's K = M, 2 in its results)."""
     precision: Literal["fp32", "bf16"] = "fp32"
     """Compute precision: "bf16" runs encoder convs and hidden layers under bfloat16 autocast (faster on AVX512-BF16/AMX CPUs and GPUs); outputs, losses and weights stay float32."""
     crossq: bool | None = None
@@ -152,7 +156,8 @@ class SACConfig:
         check_fields(
             self,
             positive=("lr", "batch_size", "buffer_size", "updates_per_step", "init_alpha", "actor_update_every",
-                      "target_update_every", "encoder_filters", "n_step", "batch_renorm_momentum"),
+                      "target_update_every", "encoder_filters", "n_step", "batch_renorm_momentum",
+                      "augment_copies"),
             non_negative=("learning_starts", "feature_dim", "augment_pad", "batch_renorm_warmup", "augment_colour"),
             fractions=("gamma", "tau", "encoder_tau"),
             finite=("target_entropy",),
@@ -162,6 +167,8 @@ class SACConfig:
             require(widths is None or (len(widths) > 0 and all(w > 0 for w in widths)),
                     f"--{name.replace('_', '-')} must be positive widths, got {widths}")
         require(self.augment_colour <= 1, f"--augment-colour must be in [0, 1], got {self.augment_colour}")
+        require(self.augment_copies == 1 or (self.augment and self.augment_pad > 0) or self.augment_colour > 0,
+                f"--augment-copies {self.augment_copies} needs an augmentation (--augment-pad or --augment-colour)")
         require(0 <= self.adam_beta1 < 1, f"--adam-beta1 must be in [0, 1), got {self.adam_beta1}")
         require(not (self.crossq and self.target_encoder),
                 "--target-encoder needs --no-crossq: CrossQ has no target critics")
@@ -226,6 +233,7 @@ class SAC:
         self.encoder = ObservationEncoder(observation_space, cfg.encoder, cfg.feature_dim, cfg.encoder_filters, bf16)
         self.encoder.to(self.device)
         self.pixels = self.encoder.pixels
+        self.copies = cfg.augment_copies if self.pixels else 1  # augmented copies of each update's batch
         feat = self.encoder.out_dim
         brn = dict(momentum=cfg.batch_renorm_momentum, warmup_steps=cfg.batch_renorm_warmup) if cfg.crossq else None
         norm_actor = cfg.crossq and (cfg.crossq_actor_norm if cfg.crossq_actor_norm is not None else not self.pixels)
@@ -301,12 +309,13 @@ class SAC:
         device = self.device
         # gamma^m (n-step samples) times 1 - terminated: the bootstrap's weight, in `not_done`.
         not_done = batch.not_done if batch.discount is None else batch.not_done * batch.discount / self.config.gamma
+        n = self.copies  # each copy augmented on its own: rows i, B + i, ... are one transition
         batch = Batch(
-            obs=self._augment(_to(batch.obs, device)),
-            action=batch.action.to(device),
-            reward=batch.reward.to(device),
-            next_obs=self._augment(_to(batch.next_obs, device)),
-            not_done=not_done.to(device),
+            obs=self._augment(_repeat(_to(batch.obs, device), n)),
+            action=_repeat(batch.action.to(device), n),
+            reward=_repeat(batch.reward.to(device), n),
+            next_obs=self._augment(_repeat(_to(batch.next_obs, device), n)),
+            not_done=_repeat(not_done.to(device), n),
         )
         actor_steps = (self.num_updates + 1) % self.config.actor_update_every == 0
         # Encoded once: the critics' features with grads, the actor's detached (or, on its steps, through its trunk).
@@ -339,6 +348,8 @@ class SAC:
         with torch.no_grad():
             soft_value = next_q.min(dim=0).values - self.alpha * next_log_prob  # V(s')
             target = batch.reward + self.config.gamma * batch.not_done * soft_value
+            if self.copies > 1:  # DrQ's K: one target per transition, the mean over its copies
+                target = target.view(self.copies, -1).mean(dim=0).repeat(self.copies)
         critic_loss = (q - target).pow(2).mean(dim=1).sum()  # sum over the two critics of their MSE
 
         self.critic_optimizer.zero_grad(set_to_none=True)
@@ -452,6 +463,15 @@ class SAC:
 def _set_training(norms: list[nn.Module], mode: bool) -> None:
     for norm in norms:
         norm.training = mode
+
+
+def _repeat(x, n: int):
+    """n copies of a batch (a tensor or a dict of them) stacked along the batch dimension; itself where n is 1."""
+    if n == 1:
+        return x
+    if isinstance(x, dict):
+        return {key: _repeat(value, n) for key, value in x.items()}
+    return torch.cat([x] * n)
 
 
 def _to(obs, device: torch.device):
