@@ -15,8 +15,8 @@ import ctypes.util
 import sys
 
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
-# Above mallopt(3)'s documented 32 MiB, which glibc 2.36 accepts: a first conv's output at batch 512 and
-# 84x84 (55 MiB) is past 32 MiB. A glibc that refuses it gets the documented limit.
+# Above mallopt(3)'s documented 32 MiB, which glibc 2.36 accepts: an 84x84 update at batch 512 allocates
+# tensors past 32 MiB. A glibc that refuses it gets the documented limit.
 _MMAP_THRESHOLDS = (1 << 30, 32 << 20)
 
 

@@ -33,7 +33,7 @@ def test_a_block_past_32_mib_comes_from_the_heap_not_a_fresh_mapping():
     libc.mallinfo2.restype = _Mallinfo2
     assert keep_freed_memory() is True
     mapped = libc.mallinfo2().hblkhd  # bytes in blocks served by mmap
-    block = libc.malloc(64 << 20)  # a first conv's output at batch 512 and 84x84 is 55 MiB
+    block = libc.malloc(64 << 20)  # past 32 MiB, as an 84x84 update's tensors at batch 512 are
     try:
         assert block and libc.mallinfo2().hblkhd == mapped
     finally:
