@@ -109,8 +109,8 @@ class SACConfig:
     """Colour augmentation of obs and next_obs pixels in updates, per image: brightness, contrast and saturation
     x U(1 - s, 1 + s), hue turned by U(-s/2, s/2) (torchvision's ColorJitter(s, s, s, s/2)); 0: off."""
     augment_copies: int = 1
-    """From pixels: each update's batch under this many independent augmentations; the critic loss spans them
-    all, and each transition's target is the mean over its copies' (DrQ's K = M, 2 in its results)."""
+    """From pixels: each update's batch under this many independent augmentations; the critic and actor losses
+    span them all (DrQ's actor sees one), each transition's target the mean over its copies' (DrQ's K = M, 2)."""
     precision: Literal["fp32", "bf16"] = "fp32"
     """Compute precision: "bf16" runs encoder convs and hidden layers under bfloat16 autocast (faster on AVX512-BF16/AMX CPUs and GPUs); outputs, losses and weights stay float32."""
     crossq: bool | None = None
