@@ -309,14 +309,17 @@ class SAC:
         device = self.device
         # gamma^m (n-step samples) times 1 - terminated: the bootstrap's weight, in `not_done`.
         not_done = batch.not_done if batch.discount is None else batch.not_done * batch.discount / self.config.gamma
-        n = self.copies  # each copy augmented on its own: rows i, B + i, ... are one transition
         batch = Batch(
-            obs=self._augment(_repeat(_to(batch.obs, device), n)),
-            action=_repeat(batch.action.to(device), n),
-            reward=_repeat(batch.reward.to(device), n),
-            next_obs=self._augment(_repeat(_to(batch.next_obs, device), n)),
-            not_done=_repeat(not_done.to(device), n),
+            obs=_to(batch.obs, device),
+            action=batch.action.to(device),
+            reward=batch.reward.to(device),
+            next_obs=_to(batch.next_obs, device),
+            not_done=not_done.to(device),
         )
+        if self.copies > 1:  # DrQ's K = M: rows i, B + i, ... are one transition, each copy augmented on its own
+            rows = torch.arange(len(batch.reward), device=device).repeat(self.copies)
+            batch = Batch(*(index(part, rows) for part in batch if part is not None))
+        batch = batch._replace(obs=self._augment(batch.obs), next_obs=self._augment(batch.next_obs))
         actor_steps = (self.num_updates + 1) % self.config.actor_update_every == 0
         # Encoded once: the critics' features with grads, the actor's detached (or, on its steps, through its trunk).
         features, actor_features = self.encoder.encode(batch.obs, self.actor_trunk if actor_steps else None)
@@ -463,15 +466,6 @@ class SAC:
 def _set_training(norms: list[nn.Module], mode: bool) -> None:
     for norm in norms:
         norm.training = mode
-
-
-def _repeat(x, n: int):
-    """n copies of a batch (a tensor or a dict of them) stacked along the batch dimension; itself where n is 1."""
-    if n == 1:
-        return x
-    if isinstance(x, dict):
-        return {key: _repeat(value, n) for key, value in x.items()}
-    return torch.cat([x] * n)
 
 
 def _to(obs, device: torch.device):
