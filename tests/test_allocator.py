@@ -44,7 +44,7 @@ class _FakeLibc:
     """A C library whose mallopt refuses mmap thresholds above `limit`, recording every call."""
 
     def __init__(self, limit):
-        self.limit, self.calls = limit, []
+        self.calls = []
 
         def mallopt(option, value):
             self.calls.append((option, value))
@@ -60,7 +60,7 @@ def test_a_glibc_that_refuses_1_gib_gets_the_documented_32_mib(monkeypatch, limi
     monkeypatch.setattr(allocator.ctypes, "CDLL", lambda name: libc)
     assert keep_freed_memory() is applied
     thresholds = [value for option, value in libc.calls if option == allocator._M_MMAP_THRESHOLD]
-    assert thresholds == [1 << 30] if limit >= 1 << 30 else thresholds == [1 << 30, 32 << 20]
+    assert thresholds == ([1 << 30] if limit >= 1 << 30 else [1 << 30, 32 << 20])
     # The trim and top-pad settings are made whatever the threshold's fate.
     assert {option for option, _ in libc.calls} == {allocator._M_MMAP_THRESHOLD, allocator._M_TRIM_THRESHOLD,
                                                     allocator._M_TOP_PAD}
