@@ -168,6 +168,8 @@ def task_rows(cfg: CompareConfig) -> list[dict]:
 def _mean_std(values: list[float]) -> tuple[float | None, float | None]:
     if not values:
         return None, None
+    if len(values) == 1:  # one seed has no spread to report
+        return values[0], None
     return statistics.fmean(values), statistics.pstdev(values)  # population std over seeds (numpy's default)
 
 
@@ -202,7 +204,9 @@ def build_table(compares: list[CompareConfig], sac: SACConfig, workers: int) -> 
 
 
 def _score(mean: float | None, std: float | None) -> str:
-    return "-" if mean is None else f"{mean:.0f} ± {std:.0f}"
+    if mean is None:
+        return "-"
+    return f"{mean:.0f}" if std is None else f"{mean:.0f} ± {std:.0f}"
 
 
 def table_markdown(results: dict) -> str:
@@ -217,7 +221,7 @@ def table_markdown(results: dict) -> str:
         f"{sac['init_alpha']:g}, {sac['learning_starts']} random agent steps first, {sac['updates_per_step']:g} "
         f"update per agent step, random shift {sac['augment_pad'] if sac['augment'] else 0} px. "
         f"Return: {s['eval_episodes']} deterministic evaluation episodes at {s['steps']} env steps (frames), "
-        f"mean ± std over seeds (population std). Compute: minutes per run on this machine "
+        f"mean ± std over seeds (population std; one seed: its return). Compute: minutes per run on this machine "
         f"({s['torch_threads']} torch thread(s), {s['workers']} run(s) at a time), training / with evaluations.",
         "",
         "| task | action repeat | dexsac SAC | seeds | DrQ | CURL | SAC state | >= DrQ | > CURL | minutes per run |",

@@ -267,7 +267,8 @@ def test_benchmark_table_counts_the_goals_from_each_runs_metrics(tmp_path):
     text = bench.table_markdown(results)
     assert "| cartpole-swingup | 8 | 790 ± 10 | 2/2 | 759 ± 92 | 582 ± 146 | 835 ± 22 | yes | yes | 2 / 3 |" in text
     assert "| finger-spin | 2 | 825 ± 25 | 2/2 | 901 ± 104 | 767 ± 56 | 811 ± 46 | no | yes |" in text
-    assert "| walker-walk | 2 | 950 ± 0 | 1/2 |" in text and "| - | - |" in text  # not judged until every seed is in
+    assert rows["walker-walk"]["std"] is None  # one finished seed: no spread, not a std of 0
+    assert "| walker-walk | 2 | 950 | 1/2 |" in text and "| - | - |" in text  # not judged until every seed is in
     assert "At or above DrQ on 1 of 2 finished tasks (goal: 4 of 6); above CURL on 2 of 2 (goal: 6 of 6)." in text
     # The settings that decide the score, as the benchmark's pixels-alone defaults resolve them.
     assert "encoder compact with 16 filters" in text and "target critics, lr 0.001, initial temperature 0.1," in text
