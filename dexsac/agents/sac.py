@@ -318,7 +318,8 @@ class SAC:
         )
         if self.copies > 1:  # DrQ's K = M: rows i, B + i, ... are one transition, each copy augmented on its own
             rows = torch.arange(len(batch.reward), device=device).repeat(self.copies)
-            batch = Batch(*(index(part, rows) for part in batch if part is not None))
+            parts = {name: part for name, part in batch._asdict().items() if part is not None}
+            batch = batch._replace(**{name: index(part, rows) for name, part in parts.items()})
         batch = batch._replace(obs=self._augment(batch.obs), next_obs=self._augment(batch.next_obs))
         actor_steps = (self.num_updates + 1) % self.config.actor_update_every == 0
         # Encoded once: the critics' features with grads, the actor's detached (or, on its steps, through its trunk).
