@@ -17,6 +17,11 @@ benchmarks/results/dmc100k/ too.
     .venv/bin/python benchmarks/dmc100k.py --seeds 5 --extend                # seeds 3 and 4 join the table
     .venv/bin/python benchmarks/dmc100k.py --table-only                      # the table of the runs so far
     .venv/bin/python benchmarks/dmc100k.py --cost                            # what one run costs here, extrapolated
+    .venv/bin/python benchmarks/dmc100k.py --obs state --seeds 5 --out runs/dmc100k-state  # beside "SAC state"
+
+With 5 or more finished seeds a task's cell adds the IQM over seeds and its 95% bootstrap interval.
+`--obs state` trains from the flattened observation dict (SAC's state defaults unless flags say otherwise):
+the same agent without the encoder, so a gap that state shares is not the encoder's.
 
 Every SACConfig setting is a flag of the same name as in `dexsac train` (--encoder, --encoder-filters,
 --batch-size, --learning-starts, --updates-per-step, --augment-pad, ...). Note that SAC's
@@ -42,7 +47,7 @@ from dexsac import rundir  # noqa: E402
 from dexsac.allocator import keep_freed_memory  # noqa: E402
 from dexsac.agents.sac import SACConfig  # noqa: E402
 from dexsac.cli import _add_fields  # noqa: E402 - the SAC flags exactly as `dexsac train` spells them
-from dexsac.compare.report import read_curve, run_name, save_png  # noqa: E402
+from dexsac.compare.report import iqm, iqm_interval, read_curve, run_name, save_png  # noqa: E402
 from dexsac.compare.runner import (  # noqa: E402
     CompareConfig,
     check_compare_dir,
@@ -57,6 +62,7 @@ from dexsac.envs.dmc import default_action_repeat, parse_env_id  # noqa: E402
 
 TASKS = ("cartpole-swingup", "finger-spin", "reacher-easy", "cheetah-run", "walker-walk", "ball_in_cup-catch")
 BENCHMARK_STEPS, BENCHMARK_EPISODES = 100_000, 10
+IQM_SEEDS = 5  # from this many finished seeds a task also reports the IQM with a bootstrap interval
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "dmc100k"
 
@@ -92,7 +98,7 @@ SOURCES = {
 def task_compare(task: str, args, out: Path) -> CompareConfig:
     """One task's compare: SAC alone, every run to the budget ("solved" at DrQ's 100k return, for summary.md)."""
     train = TrainConfig(
-        env=f"dmc:{task}", obs="pixels", steps=args.steps, eval_every=args.eval_every,
+        env=f"dmc:{task}", obs=args.obs, steps=args.steps, eval_every=args.eval_every,
         eval_episodes=args.eval_episodes, checkpoint_every=args.checkpoint_every, image_size=args.image_size,
         frame_stack=args.frame_stack, action_repeat=args.action_repeat, torch_threads=args.torch_threads,
         device=args.device,
@@ -107,6 +113,16 @@ def pixels_alone(size: int, stack: int):
     from gymnasium import spaces
 
     return spaces.Dict({"pixels": spaces.Box(0, 255, (size, size, 3 * stack), np.uint8)})
+
+
+def observation_space(args):
+    """The space SACConfig resolves its defaults for: pixels alone, or a state vector (any length will do)."""
+    import numpy as np
+    from gymnasium import spaces
+
+    if args.obs == "state":
+        return spaces.Box(-np.inf, np.inf, (1,), np.float32)
+    return pixels_alone(args.image_size or 84, args.frame_stack or 3)
 
 
 def action_repeat(cfg: CompareConfig) -> int:
@@ -179,9 +195,12 @@ def build_table(compares: list[CompareConfig], sac: SACConfig, workers: int) -> 
         task = Path(cfg.out).name
         rows = task_rows(cfg)
         finished = [row for row in rows if row["finished"]]
-        mean, std = _mean_std([row["return"] for row in finished])
+        returns = [row["return"] for row in finished]
+        mean, std = _mean_std(returns)
+        enough = len(returns) >= IQM_SEEDS
         entry = {"task": task, "env": cfg.train.env, "action_repeat": action_repeat(cfg), "seeds": cfg.seeds,
                  "finished": len(finished), "mean": mean, "std": std,
+                 "iqm": iqm(returns) if enough else None, "iqm_ci95": list(iqm_interval(returns)) if enough else None,
                  "train_minutes": _mean_std([row["train_minutes"] for row in finished])[0],
                  "total_minutes": _mean_std([row["total_minutes"] for row in finished])[0],
                  "runs": rows, "compare_dir": str(cfg.out)}
@@ -190,11 +209,11 @@ def build_table(compares: list[CompareConfig], sac: SACConfig, workers: int) -> 
         tasks.append(entry)
     train = compares[0].train
     return {
-        "benchmark": "DeepMind Control Suite, PlaNet's six tasks, pixels",
-        "settings": {"steps": train.steps, "eval_every": train.eval_every, "eval_episodes": train.eval_episodes,
-                     "seeds": compares[0].seeds, "image_size": train.image_size, "frame_stack": train.frame_stack,
-                     "action_repeat": train.action_repeat, "torch_threads": train.torch_threads,
-                     "workers": workers},
+        "benchmark": f"DeepMind Control Suite, PlaNet's six tasks, {train.obs}",
+        "settings": {"obs": train.obs, "steps": train.steps, "eval_every": train.eval_every,
+                     "eval_episodes": train.eval_episodes, "seeds": compares[0].seeds,
+                     "image_size": train.image_size, "frame_stack": train.frame_stack,
+                     "action_repeat": train.action_repeat, "torch_threads": train.torch_threads, "workers": workers},
         "sac_config": asdict(sac),
         "published": {name: {"source": SOURCES[name], "scores": scores} for name, scores in PUBLISHED.items()},
         "tasks": tasks,
@@ -209,19 +228,37 @@ def _score(mean: float | None, std: float | None) -> str:
     return f"{mean:.0f}" if std is None else f"{mean:.0f} ± {std:.0f}"
 
 
+def _dexsac_score(task: dict) -> str:
+    """mean ± std, and from IQM_SEEDS finished seeds the IQM with its 95% bootstrap interval."""
+    cell = _score(task["mean"], task["std"])
+    if task.get("iqm") is not None:
+        low, high = task["iqm_ci95"]
+        cell += f"; IQM {task['iqm']:.0f} [{low:.0f}, {high:.0f}]"
+    return cell
+
+
+def _observations(s: dict, sac: dict) -> str:
+    if s.get("obs") == "state":
+        return "the flattened state observation (no encoder)"
+    return (f"{s['image_size']}x{s['image_size']} pixels, {s['frame_stack']} frames stacked, "
+            f"encoder {sac['encoder']} with {sac['encoder_filters']} filters")
+
+
 def table_markdown(results: dict) -> str:
     s, sac = results["settings"], results["sac_config"]
     at = f"{s['steps'] // 1000}k" if s["steps"] % 1000 == 0 else str(s["steps"])
+    state = s.get("obs") == "state"  # results.json from before --obs existed are pixels
+    shift = "" if state else f", random shift {sac['augment_pad'] if sac['augment'] else 0} px"
     lines = [
-        f"# Pixel SAC on the DeepMind Control Suite at {at} env steps",
+        f"# {'State' if state else 'Pixel'} SAC on the DeepMind Control Suite at {at} env steps",
         "",
-        f"dexsac SAC from {s['image_size']}x{s['image_size']} pixels, {s['frame_stack']} frames stacked, "
-        f"encoder {sac['encoder']} with {sac['encoder_filters']} filters, batch {sac['batch_size']}, "
+        f"dexsac SAC from {_observations(s, sac)}, batch {sac['batch_size']}, "
         f"{'CrossQ critics' if sac['crossq'] else 'target critics'}, lr {sac['lr']:g}, initial temperature "
         f"{sac['init_alpha']:g}, {sac['learning_starts']} random agent steps first, {sac['updates_per_step']:g} "
-        f"update per agent step, random shift {sac['augment_pad'] if sac['augment'] else 0} px. "
+        f"update per agent step, {sac['n_step']}-step returns{shift}. "
         f"Return: {s['eval_episodes']} deterministic evaluation episodes at {s['steps']} env steps (frames), "
-        f"mean ± std over seeds (population std; one seed: its return). Compute: minutes per run on this machine "
+        f"mean ± std over seeds (population std; one seed: its return; from {IQM_SEEDS} seeds also the IQM and "
+        f"its 95% bootstrap interval over seeds). Compute: minutes per run on this machine "
         f"({s['torch_threads']} torch thread(s), {s['workers']} run(s) at a time), training / with evaluations.",
         "",
         "| task | action repeat | dexsac SAC | seeds | DrQ | CURL | SAC state | >= DrQ | > CURL | minutes per run |",
@@ -237,7 +274,7 @@ def table_markdown(results: dict) -> str:
         above_curl += gt_curl
         minutes = "-" if t["train_minutes"] is None else f"{t['train_minutes']:.0f} / {t['total_minutes']:.0f}"
         lines.append(
-            f"| {t['task']} | {t['action_repeat']} | {_score(t['mean'], t['std'])} | {t['finished']}/{t['seeds']} | "
+            f"| {t['task']} | {t['action_repeat']} | {_dexsac_score(t)} | {t['finished']}/{t['seeds']} | "
             f"{_score(*t['DrQ'])} | {_score(*t['CURL'])} | {_score(*t['SAC state'])} | "
             f"{('yes' if ge_drq else 'no') if done else '-'} | {('yes' if gt_curl else 'no') if done else '-'} | "
             f"{minutes} |")
@@ -413,6 +450,8 @@ def measure_cost(args, sac: SACConfig, tasks: list[str]) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], epilog=__doc__.split("\n\n", 1)[1],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--obs", choices=["pixels", "state"], default="pixels",
+                        help="what SAC sees: pixels (the benchmark) or the flattened state (beside 'SAC state')")
     parser.add_argument("--tasks", nargs="+", choices=TASKS, default=list(TASKS), help="tasks (default: all six)")
     parser.add_argument("--seeds", type=int, default=3, help="seeds per task: runs use seeds 0 .. K-1")
     parser.add_argument("--steps", type=int, default=BENCHMARK_STEPS, help="env steps (frames) per run")
@@ -450,8 +489,11 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     keep_freed_memory()  # as `dexsac train` and compare workers run: freed batch memory reused, not faulted in
     sac = SACConfig(**{key.split(":", 1)[1]: value for key, value in vars(args).items() if key.startswith("sac:")})
-    sac = sac.resolved(pixels_alone(args.image_size or 84, args.frame_stack or 3))  # the defaults a run records
+    sac = sac.resolved(observation_space(args))  # the defaults a run records
     sac.validate()
+    if args.cost and args.obs != "pixels":
+        print("dmc100k: --cost times pixel updates; it takes no --obs state", file=sys.stderr)
+        return 2
     if args.cost:
         measure_cost(args, sac, args.tasks)
         return 0
@@ -466,7 +508,7 @@ def main(argv: list[str] | None = None) -> int:
         for cfg in compares:  # every run is finished now: the compare reuses them and writes its report
             if not any(f.startswith(f"{Path(cfg.out).name} ") for f in failures):
                 run_compare(cfg, {"sac": sac})
-    full = (set(args.tasks) == set(TASKS) and args.steps == BENCHMARK_STEPS
+    full = (args.obs == "pixels" and set(args.tasks) == set(TASKS) and args.steps == BENCHMARK_STEPS
             and args.eval_episodes == BENCHMARK_EPISODES)
     directories = [out]
     if args.results or full:

@@ -297,3 +297,33 @@ def test_benchmark_adds_seeds_to_a_task_only_with_extend(tmp_path, monkeypatch):
                        ["cartpole-swingup seed 0", "cartpole-swingup seed 1", "cartpole-swingup seed 2"]]
     saved = json.loads((tmp_path / "cartpole-swingup" / "compare.json").read_text())
     assert saved["settings"]["seeds"] == 3 and saved["extended"][0]["from_seeds"] == 2
+
+
+def test_benchmark_from_state_reports_the_iqm_of_five_seeds_and_keeps_the_pixel_table(tmp_path, monkeypatch):
+    bench = load_benchmark()
+    monkeypatch.setattr(bench, "RESULTS", tmp_path / "pixel-table")  # where the full pixel benchmark writes
+    monkeypatch.setattr(bench, "probe_env", lambda cfg: None)
+    out = tmp_path / "state"
+    columns = "step,wall_time_s,wall_time_total_s,robot_time_s,eval_return,eval_success_rate"
+    finals = [100, 500, 520, 540, 900]  # IQM: the middle 3 of 5 (numpy's interpolated quartiles)
+    for task in bench.TASKS:
+        for seed, value in enumerate(finals):
+            run = out / task / "runs" / f"sac-seed{seed}"
+            run.mkdir(parents=True)
+            (run / "metrics.csv").write_text(f"{columns}\n100000,60,90,5,{value},\n")
+    # --table-only trains nothing; all six tasks at 100k would be the full benchmark, were it from pixels.
+    assert bench.main(["--obs", "state", "--seeds", "5", "--out", str(out), "--table-only"]) == 0
+    text = (out / "table.md").read_text()
+    assert text.startswith("# State SAC on the DeepMind Control Suite at 100k env steps")
+    assert "from the flattened state observation (no encoder)" in text and "random shift" not in text
+    # State's defaults are SAC's from state, not the pixels-alone ones: CrossQ critics, temperature 1.
+    assert "CrossQ critics" in text and "initial temperature 1," in text and "3-step returns" in text
+    cell = f"| finger-spin | 2 | 512 ± {np.std(finals):.0f}; IQM 520 ["
+    assert cell in text
+    results = json.loads((out / "results.json").read_text())
+    assert results["settings"]["obs"] == "state"
+    finger = next(t for t in results["tasks"] if t["task"] == "finger-spin")
+    low, high = finger["iqm_ci95"]
+    assert finger["iqm"] == pytest.approx(520) and low <= 520 <= high and low >= 100 and high <= 900
+    assert not (tmp_path / "pixel-table").exists()  # the state table never replaces the pixel one
+    assert bench.main(["--obs", "state", "--cost"]) == 2  # --cost times pixel updates only
