@@ -237,22 +237,18 @@ def _dexsac_score(task: dict) -> str:
     return cell
 
 
-def _observations(s: dict, sac: dict) -> str:
-    if s.get("obs") == "state":
-        return "the flattened state observation (no encoder)"
-    return (f"{s['image_size']}x{s['image_size']} pixels, {s['frame_stack']} frames stacked, "
-            f"encoder {sac['encoder']} with {sac['encoder_filters']} filters")
-
-
 def table_markdown(results: dict) -> str:
     s, sac = results["settings"], results["sac_config"]
     at = f"{s['steps'] // 1000}k" if s["steps"] % 1000 == 0 else str(s["steps"])
     state = s.get("obs") == "state"  # results.json from before --obs existed are pixels
+    seen = "the flattened state observation (no encoder)" if state else (
+        f"{s['image_size']}x{s['image_size']} pixels, {s['frame_stack']} frames stacked, "
+        f"encoder {sac['encoder']} with {sac['encoder_filters']} filters")
     shift = "" if state else f", random shift {sac['augment_pad'] if sac['augment'] else 0} px"
     lines = [
         f"# {'State' if state else 'Pixel'} SAC on the DeepMind Control Suite at {at} env steps",
         "",
-        f"dexsac SAC from {_observations(s, sac)}, batch {sac['batch_size']}, "
+        f"dexsac SAC from {seen}, batch {sac['batch_size']}, "
         f"{'CrossQ critics' if sac['crossq'] else 'target critics'}, lr {sac['lr']:g}, initial temperature "
         f"{sac['init_alpha']:g}, {sac['learning_starts']} random agent steps first, {sac['updates_per_step']:g} "
         f"update per agent step, {sac['n_step']}-step returns{shift}. "
@@ -491,10 +487,10 @@ def main(argv: list[str] | None = None) -> int:
     sac = SACConfig(**{key.split(":", 1)[1]: value for key, value in vars(args).items() if key.startswith("sac:")})
     sac = sac.resolved(observation_space(args))  # the defaults a run records
     sac.validate()
-    if args.cost and args.obs != "pixels":
-        print("dmc100k: --cost times pixel updates; it takes no --obs state", file=sys.stderr)
-        return 2
     if args.cost:
+        if args.obs != "pixels":
+            print("dmc100k: --cost times pixel updates; it takes no --obs state", file=sys.stderr)
+            return 2
         measure_cost(args, sac, args.tasks)
         return 0
     if args.workers > 2:
