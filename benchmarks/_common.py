@@ -6,12 +6,14 @@ import platform
 import numpy as np
 
 
-def machine_line() -> str:
+def machine_line(torch_threads: int | None = None) -> str:
+    """One line naming the machine and versions; torch_threads: what the runs use, where not this process."""
     import mujoco
     import torch
 
+    threads = torch.get_num_threads() if torch_threads is None else torch_threads
     return (
         f"machine: {platform.machine()} {os.cpu_count()} cpus, python {platform.python_version()}, "
-        f"mujoco {mujoco.__version__}, torch {torch.__version__} ({torch.get_num_threads()} threads), "
+        f"mujoco {mujoco.__version__}, torch {torch.__version__} ({threads} threads), "
         f"numpy {np.__version__}, MUJOCO_GL={os.environ.get('MUJOCO_GL')}"
     )

@@ -217,7 +217,7 @@ def build_table(compares: list[CompareConfig], sac: SACConfig, workers: int) -> 
         "sac_config": asdict(sac),
         "published": {name: {"source": SOURCES[name], "scores": scores} for name, scores in PUBLISHED.items()},
         "tasks": tasks,
-        "machine": machine_line(),
+        "machine": machine_line(train.torch_threads),
         "written": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
 
@@ -497,7 +497,7 @@ def main(argv: list[str] | None = None) -> int:
         print("dmc100k: --workers above 2 oversubscribes this project's 2-core machines", file=sys.stderr)
     out = Path(args.out)
     compares = [task_compare(task, args, out) for task in args.tasks]
-    print(machine_line(), file=sys.stderr)
+    print(machine_line(args.torch_threads), file=sys.stderr)
     workers = max(1, min(args.workers, args.seeds * len(compares)))
     failures = [] if args.table_only else run_all(compares, sac, workers)
     if not args.table_only:

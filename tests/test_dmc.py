@@ -247,6 +247,7 @@ def test_published_scores_follow_the_task_names_not_the_papers_row_order():
 def test_benchmark_table_counts_the_goals_from_each_runs_metrics(tmp_path):
     bench = load_benchmark()
     args = bench.build_parser().parse_args(["--out", str(tmp_path), "--steps", "1000", "--seeds", "2",
+                                            "--torch-threads", "3",
                                             "--tasks", "cartpole-swingup", "finger-spin", "walker-walk"])
     compares = [bench.task_compare(task, args, tmp_path) for task in args.tasks]
     # cartpole: both seeds above DrQ's 759; finger: between CURL's 767 and DrQ's 901; walker: one seed unfinished.
@@ -260,6 +261,7 @@ def test_benchmark_table_counts_the_goals_from_each_runs_metrics(tmp_path):
             (run / "metrics.csv").write_text("\n".join([columns, *rows]) + "\n")
     results = bench.build_table(compares, SACConfig().resolved(bench.pixels_alone(84, 3)), workers=2)
     rows = {t["task"]: t for t in results["tasks"]}
+    assert "(3 threads)" in results["machine"]  # the runs' torch threads, not this process's
     cartpole = rows["cartpole-swingup"]
     assert cartpole["mean"] == pytest.approx(790) and cartpole["std"] == pytest.approx(10)
     assert cartpole["train_minutes"] == pytest.approx(2) and cartpole["total_minutes"] == pytest.approx(3)
