@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
 import os
 import signal
@@ -472,3 +473,29 @@ def test_a_setting_added_since_a_compare_was_written_reads_as_its_default(tmp_pa
     with pytest.raises(DexsacError, match=r"keep_checkpoints 3 -> 5"):
         check_compare_dir(out, pinned_settings(tiny_config(out, algos=("sac",), keep_checkpoints=5),
                                                {"sac": SACConfig(**TINY_SAC)}))
+
+
+class _Writes(io.RawIOBase):
+    """A raw stream that records each write, as the pipe under a compare's stderr would see them."""
+
+    def __init__(self):
+        self.writes: list[bytes] = []
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, data) -> int:
+        self.writes.append(bytes(data))
+        return len(data)
+
+
+def test_each_stderr_line_of_a_parallel_compare_is_one_write_even_under_pythonunbuffered(monkeypatch):
+    # PYTHONUNBUFFERED's stderr: no binary buffer, text written through; print() is then two writes,
+    # and two workers' "stopped at step" lines interleaved on one pipe.
+    raw = _Writes()
+    monkeypatch.setattr(sys, "stderr", io.TextIOWrapper(raw, write_through=True))
+    runner._whole_lines()
+    print("dexsac: stopped at step 107, checkpoint in runs/sac-seed0/checkpoints", file=sys.stderr, flush=True)
+    print("dexsac: stopped at step 153, checkpoint in runs/sac-seed1/checkpoints", file=sys.stderr, flush=True)
+    assert raw.writes == [b"dexsac: stopped at step 107, checkpoint in runs/sac-seed0/checkpoints\n",
+                          b"dexsac: stopped at step 153, checkpoint in runs/sac-seed1/checkpoints\n"]

@@ -223,12 +223,23 @@ def _init_worker(torch_threads: int) -> None:
     # Before torch is imported in the fresh (spawned) process, so OpenMP starts with this many threads.
     os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = str(torch_threads)
     allocator.keep_freed_memory()
+    _whole_lines()
     # Between runs a worker ignores both: a stop is the compare's to order (_stop_runs), and the
     # run in progress sets its own handlers (dexsac.train.StopSignals).
     for stop in (signal.SIGINT, signal.SIGTERM):
         signal.signal(stop, signal.SIG_IGN)
     # A worker outliving a killed compare would keep writing its run while the rerun resumes it.
     threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True).start()
+
+
+def _whole_lines() -> None:
+    """Write each stderr line in one piece, so that the workers' and the compare's lines never interleave.
+
+    Under PYTHONUNBUFFERED, print() writes the text and its newline apart, and another process's line
+    can land between them.
+    """
+    if hasattr(sys.stderr, "reconfigure"):
+        sys.stderr.reconfigure(write_through=False, line_buffering=True)
 
 
 def _exit_with_parent(parent: int) -> None:
@@ -286,6 +297,7 @@ def run_local(specs: dict, workers: int, torch_threads: int, report) -> dict:
             report(key, outcomes[key])
         return outcomes
     context = multiprocessing.get_context("spawn")  # fork would copy torch's threads and GL state
+    _whole_lines()
     queue, running = list(specs.items()), {}
     # SIGTERM raises KeyboardInterrupt here, as Ctrl-C does, so that a killed compare stops its runs in order.
     pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker, initargs=(torch_threads,))
