@@ -198,12 +198,14 @@ def build_table(compares: list[CompareConfig], sac: SACConfig, workers: int) -> 
         returns = [row["return"] for row in finished]
         mean, std = _mean_std(returns)
         enough = len(returns) >= IQM_SEEDS
+        pinned = Path(cfg.out) / "compare.json"
+        hardware = rundir.read_json(pinned).get("hardware", []) if pinned.is_file() else []
         entry = {"task": task, "env": cfg.train.env, "action_repeat": action_repeat(cfg), "seeds": cfg.seeds,
                  "finished": len(finished), "mean": mean, "std": std,
                  "iqm": iqm(returns) if enough else None, "iqm_ci95": list(iqm_interval(returns)) if enough else None,
                  "train_minutes": _mean_std([row["train_minutes"] for row in finished])[0],
                  "total_minutes": _mean_std([row["total_minutes"] for row in finished])[0],
-                 "runs": rows, "compare_dir": str(cfg.out)}
+                 "runs": rows, "compare_dir": str(cfg.out), "hardware": hardware}
         for name, scores in PUBLISHED.items():
             entry[name] = scores[task]
         tasks.append(entry)
@@ -269,6 +271,7 @@ def table_markdown(results: dict) -> str:
         at_drq += ge_drq
         above_curl += gt_curl
         minutes = "-" if t["train_minutes"] is None else f"{t['train_minutes']:.0f} / {t['total_minutes']:.0f}"
+        minutes += "*" * bool(t.get("hardware"))
         lines.append(
             f"| {t['task']} | {t['action_repeat']} | {_dexsac_score(t)} | {t['finished']}/{t['seeds']} | "
             f"{_score(*t['DrQ'])} | {_score(*t['CURL'])} | {_score(*t['SAC state'])} | "
@@ -279,12 +282,23 @@ def table_markdown(results: dict) -> str:
         f"At or above DrQ on {at_drq} of {counted} finished tasks (goal: 4 of 6); above CURL on {above_curl} of "
         f"{counted} (goal: 6 of 6).",
     ]
+    moved = [f"{t['task']} ({_hardware_changes(t['hardware'])})" for t in results["tasks"] if t.get("hardware")]
+    if moved:
+        lines.append(f"*Resumed with another device or thread count, so these minutes mix two speeds: "
+                     f"{'; '.join(moved)}.")
     if s["steps"] != BENCHMARK_STEPS:
         lines.append(f"These runs stop at {s['steps']} env steps: the published scores are at 100k.")
     lines += ["", "Published scores (mean ± std at 100k env steps):"]
     lines += [f"- {name}: {p['source']}" for name, p in results["published"].items()]
     lines += ["", results["machine"], ""]
     return "\n".join(lines)
+
+
+def _hardware_changes(history: list[dict]) -> str:
+    """compare.json's "hardware" entries in words: "torch_threads 1 -> 2 at 2026-12-21T16:00:00+0000"."""
+    words = [" and ".join(f"{name} {change[0]} -> {change[1]}" for name, change in entry.items() if name != "at")
+             + f" at {entry['at']}" for entry in history]
+    return ", ".join(words)
 
 
 def plot_table(results: dict, axes) -> None:

@@ -354,6 +354,27 @@ def test_extend_continues_unsolved_runs_to_a_larger_budget(tmp_path):
     assert [(e["from_seeds"], e["to_seeds"], e["to_steps"]) for e in history] == [(1, 1, 600), (1, 2, 600)]
 
 
+def test_another_thread_count_or_device_continues_a_compare_and_is_recorded(tmp_path):
+    never = dict(return_threshold=-1e-9)  # no run solves: each goes to the budget
+    algos = {"sac": TINY_ALGOS["sac"]}
+    run_compare(tiny_config(tmp_path / "cmp", algos=("sac",), **never), algos)
+    two = tiny_config(tmp_path / "cmp", algos=("sac",), torch_threads=2, **never)
+    run_compare(two, algos)  # where the runs compute, not what they compute: not refused
+    assert json.loads((tmp_path / "cmp" / "results.json").read_text())["execution"]["runs"] == {"sac-seed0": "reused"}
+    pinned = json.loads((tmp_path / "cmp" / "compare.json").read_text())
+    [entry] = pinned["hardware"]  # the compare's minutes now mix one thread and two
+    assert pinned["settings"]["torch_threads"] == 2 and entry["torch_threads"] == [1, 2] and "device" not in entry
+    check_compare_dir(tmp_path / "cmp", pinned_settings(two, algos))  # no change: nothing more recorded
+    assert len(json.loads((tmp_path / "cmp" / "compare.json").read_text())["hardware"]) == 1
+    cpu = pinned_settings(tiny_config(tmp_path / "cmp", algos=("sac",), device="cpu", **never), algos)
+    check_compare_dir(tmp_path / "cmp", cpu)
+    assert json.loads((tmp_path / "cmp" / "compare.json").read_text())["hardware"][1] | {"at": None} == {
+        "device": ["auto", "cpu"], "torch_threads": [2, 1], "at": None}
+    budget = tiny_config(tmp_path / "cmp", algos=("sac",), steps=600, torch_threads=3, **never)
+    with pytest.raises(DexsacError, match=r"other settings \(steps 400 -> 600\) \(add --extend"):  # named alone
+        check_compare_dir(tmp_path / "cmp", pinned_settings(budget, algos))
+
+
 def test_a_compare_of_another_format_is_refused_in_one_line(tmp_path):
     out = tmp_path / "cmp"
     cfg = tiny_config(out, algos=("sac",))

@@ -259,6 +259,8 @@ def test_benchmark_table_counts_the_goals_from_each_runs_metrics(tmp_path):
             run.mkdir(parents=True)
             rows = ["500,60,90,5,100,"] + ([f"1000,120,180,10,{value},"] if value is not None else [])
             (run / "metrics.csv").write_text("\n".join([columns, *rows]) + "\n")
+    moved = {"hardware": [{"torch_threads": [1, 2], "at": "2026-12-21T16:00:00+0000"}]}  # resumed on two threads
+    (tmp_path / "finger-spin" / "compare.json").write_text(json.dumps(moved))
     results = bench.build_table(compares, SACConfig().resolved(bench.pixels_alone(84, 3)), workers=2)
     rows = {t["task"]: t for t in results["tasks"]}
     assert "(3 threads)" in results["machine"]  # the runs' torch threads, not this process's
@@ -268,7 +270,8 @@ def test_benchmark_table_counts_the_goals_from_each_runs_metrics(tmp_path):
     assert rows["walker-walk"]["finished"] == 1  # the unfinished seed is left out of the mean
     text = bench.table_markdown(results)
     assert "| cartpole-swingup | 8 | 790 ± 10 | 2/2 | 759 ± 92 | 582 ± 146 | 835 ± 22 | yes | yes | 2 / 3 |" in text
-    assert "| finger-spin | 2 | 825 ± 25 | 2/2 | 901 ± 104 | 767 ± 56 | 811 ± 46 | no | yes |" in text
+    assert "| finger-spin | 2 | 825 ± 25 | 2/2 | 901 ± 104 | 767 ± 56 | 811 ± 46 | no | yes | 2 / 3* |" in text
+    assert "mix two speeds: finger-spin (torch_threads 1 -> 2 at 2026-12-21T16:00:00+0000)." in text
     assert rows["walker-walk"]["std"] is None  # one finished seed: no spread, not a std of 0
     assert "| walker-walk | 2 | 950 | 1/2 |" in text and "| - | - |" in text  # not judged until every seed is in
     assert "At or above DrQ on 1 of 2 finished tasks (goal: 4 of 6); above CURL on 2 of 2 (goal: 6 of 6)." in text

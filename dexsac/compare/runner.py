@@ -47,6 +47,8 @@ from dexsac.signals import handlers
 
 # TrainConfig fields that are each run's own, not the experiment's.
 PER_RUN = ("algo", "seed", "out", "resume", "progress", "stop_at_success", "stop_at_return")
+# Where the runs compute, not what: a rerun may change them, as `dexsac train --resume` may.
+HARDWARE = ("device", "torch_threads")
 
 
 @dataclass
@@ -131,6 +133,8 @@ def check_compare_dir(out: Path, pinned: dict, extend: bool = False) -> None:
     With `extend`, a larger step budget and more seeds are the differences allowed:
     compare.json then records them (and the old values under "extended"); every run
     that has not solved continues from its checkpoint, and the new seeds start.
+    Another device or torch thread count is always allowed, and recorded under
+    "hardware": the runs' minutes then mix the two.
     """
     path = out / "compare.json"
     if not path.exists():
@@ -144,18 +148,24 @@ def check_compare_dir(out: Path, pinned: dict, extend: bool = False) -> None:
     now = _flat(pinned)
     before = _flat(_defaults(list(pinned.get("algo_configs", {})))) | _flat(saved)
     diffs = [n for n in list(now) + [n for n in before if n not in now] if before.get(n) != now.get(n)]
+    moved = [n for n in diffs if n in HARDWARE]
+    diffs = [n for n in diffs if n not in HARDWARE]
     growing = bool(diffs) and all(n in ("steps", "seeds") and now[n] > before[n] for n in diffs)
     if diffs and not (extend and growing):
         changes = "; ".join(f"{n} {before.get(n)!r} -> {now.get(n)!r}" for n in diffs)
         hint = " (add --extend to continue its runs with the larger budget or seeds)" if growing else ""
         raise DexsacError(f"{out} holds a compare with other settings ({changes}){hint}; "
                           "rerun with the settings in its compare.json to resume it, or choose another --out")
+    at = {"at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     if diffs:
-        history = saved.get("extended", []) + [
+        saved["extended"] = saved.get("extended", []) + [
             {f"{edge}_{n}": value[n] for n in ("steps", "seeds") for edge, value in (("from", before), ("to", now))}
-            | {"at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+            | at
         ]
-        rundir.write_json(path, {**saved, **pinned, "extended": history})
+    if moved:
+        saved["hardware"] = saved.get("hardware", []) + [{n: [before.get(n), now.get(n)] for n in moved} | at]
+    if diffs or moved:
+        rundir.write_json(path, {**saved, **pinned})
 
 
 def _defaults(algos: list[str]) -> dict:
