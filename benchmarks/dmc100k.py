@@ -47,7 +47,7 @@ from dexsac import rundir  # noqa: E402
 from dexsac.allocator import keep_freed_memory  # noqa: E402
 from dexsac.agents.sac import SACConfig  # noqa: E402
 from dexsac.cli import _add_fields  # noqa: E402 - the SAC flags exactly as `dexsac train` spells them
-from dexsac.compare.report import iqm, iqm_interval, read_curve, run_name, save_png  # noqa: E402
+from dexsac.compare.report import hardware_changes, iqm, iqm_interval, read_curve, run_name, save_png  # noqa: E402
 from dexsac.compare.runner import (  # noqa: E402
     CompareConfig,
     check_compare_dir,
@@ -282,7 +282,7 @@ def table_markdown(results: dict) -> str:
         f"At or above DrQ on {at_drq} of {counted} finished tasks (goal: 4 of 6); above CURL on {above_curl} of "
         f"{counted} (goal: 6 of 6).",
     ]
-    moved = [f"{t['task']} ({_hardware_changes(t['hardware'])})" for t in results["tasks"] if t.get("hardware")]
+    moved = [f"{t['task']} ({hardware_changes(t['hardware'])})" for t in results["tasks"] if t.get("hardware")]
     if moved:
         lines.append(f"*Resumed with another device or thread count, so these minutes mix two speeds: "
                      f"{'; '.join(moved)}.")
@@ -292,13 +292,6 @@ def table_markdown(results: dict) -> str:
     lines += [f"- {name}: {p['source']}" for name, p in results["published"].items()]
     lines += ["", results["machine"], ""]
     return "\n".join(lines)
-
-
-def _hardware_changes(history: list[dict]) -> str:
-    """compare.json's "hardware" entries in words: "torch_threads 1 -> 2 at 2026-12-21T16:00:00+0000"."""
-    words = [" and ".join(f"{name} {change[0]} -> {change[1]}" for name, change in entry.items() if name != "at")
-             + f" at {entry['at']}" for entry in history]
-    return ", ".join(words)
 
 
 def plot_table(results: dict, axes) -> None:

@@ -360,7 +360,9 @@ def test_another_thread_count_or_device_continues_a_compare_and_is_recorded(tmp_
     run_compare(tiny_config(tmp_path / "cmp", algos=("sac",), **never), algos)
     two = tiny_config(tmp_path / "cmp", algos=("sac",), torch_threads=2, **never)
     run_compare(two, algos)  # where the runs compute, not what they compute: not refused
-    assert json.loads((tmp_path / "cmp" / "results.json").read_text())["execution"]["runs"] == {"sac-seed0": "reused"}
+    results = json.loads((tmp_path / "cmp" / "results.json").read_text())
+    assert results["execution"]["runs"] == {"sac-seed0": "reused"} and results["hardware"][0]["torch_threads"] == [1, 2]
+    assert "thread count (torch_threads 1 -> 2 at " in (tmp_path / "cmp" / "summary.md").read_text()
     pinned = json.loads((tmp_path / "cmp" / "compare.json").read_text())
     [entry] = pinned["hardware"]  # the compare's minutes now mix one thread and two
     assert pinned["settings"]["torch_threads"] == 2 and entry["torch_threads"] == [1, 2] and "device" not in entry

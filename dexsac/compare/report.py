@@ -264,6 +264,12 @@ def _iqm_cell(spread: dict, kind: str) -> str:
     return f"{_number(spread['iqm'], kind)} [{_number(low, kind)}, {_number(high, kind)}]"
 
 
+def hardware_changes(history: list[dict]) -> str:
+    """compare.json's "hardware" entries in words: "torch_threads 1 -> 2 at 2026-12-21T16:00:00+0000"."""
+    return "; ".join(", ".join(f"{name} {change[0]} -> {change[1]}" for name, change in entry.items() if name != "at")
+                     + f" at {entry['at']}" for entry in history)
+
+
 def summary_markdown(results: dict) -> str:
     """summary.md: what was compared, the table, who did not solve within budget, the ratios."""
     s, env, crit = results["settings"], results["env"], results["criterion"]
@@ -298,8 +304,11 @@ def summary_markdown(results: dict) -> str:
         "Robot hours are env steps x dt: what the hardware would spend acting (resets excluded). Wall-clock is"
         " the compute spent training here (env steps and updates; evaluation excluded), so it depends on this"
         f" machine and on {s['torch_threads']} torch thread(s) per run.",
-        "",
     ]
+    if results.get("hardware"):
+        lines[-1] += (f" The runs were continued with another device or thread count"
+                      f" ({hardware_changes(results['hardware'])}): their wall-clock mixes two speeds.")
+    lines.append("")
     return "\n".join(lines)
 
 

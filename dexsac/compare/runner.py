@@ -485,6 +485,7 @@ def run_compare(cfg: CompareConfig, algo_configs: dict[str, Any] | None = None) 
                             {key: outcomes[key]["curve"] for key in specs})
     results["execution"] = {"backend": cfg.backend, "workers": cfg.workers, "ray_address": cfg.ray_address,
                             "runs": {run_name(*key): outcomes[key]["status"] for key in specs}}
+    results["hardware"] = rundir.read_json(out / "compare.json").get("hardware", [])  # the minutes mix these
     results["versions"] = package_versions()
     results["written"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     write_report(results, out)
