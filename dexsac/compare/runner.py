@@ -127,8 +127,8 @@ def pinned_settings(cfg: CompareConfig, algo_configs: dict[str, Any]) -> dict:
     return {"settings": cfg.settings(), "algo_configs": algos}
 
 
-def check_compare_dir(out: Path, pinned: dict, extend: bool = False) -> None:
-    """Write DIR/compare.json, or refuse when it records other settings (results would mix).
+def check_compare_dir(out: Path, pinned: dict, extend: bool = False) -> dict:
+    """Write DIR/compare.json and return what it now holds, or refuse when it records other settings.
 
     With `extend`, a larger step budget and more seeds are the differences allowed:
     compare.json then records them (and the old values under "extended"); every run
@@ -139,9 +139,10 @@ def check_compare_dir(out: Path, pinned: dict, extend: bool = False) -> None:
     path = out / "compare.json"
     if not path.exists():
         out.mkdir(parents=True, exist_ok=True)
-        rundir.write_json(path, {"format_version": rundir.FORMAT_VERSION, "dexsac": rundir.dexsac_version(), **pinned,
-                                 "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
-        return
+        record = {"format_version": rundir.FORMAT_VERSION, "dexsac": rundir.dexsac_version(), **pinned,
+                  "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+        rundir.write_json(path, record)
+        return record
     saved = rundir.read_json(path)
     rundir.check_format(saved, path)
     # A setting added since compare.json was written reads as its default, as config.json's do.
@@ -165,7 +166,9 @@ def check_compare_dir(out: Path, pinned: dict, extend: bool = False) -> None:
     if moved:
         saved["hardware"] = saved.get("hardware", []) + [{n: [before.get(n), now.get(n)] for n in moved} | at]
     if diffs or moved:
-        rundir.write_json(path, {**saved, **pinned})
+        saved |= pinned
+        rundir.write_json(path, saved)
+    return saved
 
 
 def _defaults(algos: list[str]) -> dict:
@@ -475,7 +478,7 @@ def run_compare(cfg: CompareConfig, algo_configs: dict[str, Any] | None = None) 
         print(_progress_line(done, len(specs), key, outcome, result), file=sys.stderr, flush=True)
 
     with rundir.lock(out, "dexsac compare"):
-        check_compare_dir(out, pinned, extend=cfg.extend)
+        hardware = check_compare_dir(out, pinned, extend=cfg.extend).get("hardware", [])  # the minutes mix these
         outcomes = _execute_ray(cfg, specs, report) if cfg.backend == "ray" else _execute(cfg, specs, workers, report)
     failed = [f"{run_name(*key)}: {outcomes[key]['error']}" for key in specs if "error" in outcomes[key]]
     if failed:
@@ -485,7 +488,7 @@ def run_compare(cfg: CompareConfig, algo_configs: dict[str, Any] | None = None) 
                             {key: outcomes[key]["curve"] for key in specs})
     results["execution"] = {"backend": cfg.backend, "workers": cfg.workers, "ray_address": cfg.ray_address,
                             "runs": {run_name(*key): outcomes[key]["status"] for key in specs}}
-    results["hardware"] = rundir.read_json(out / "compare.json").get("hardware", [])  # the minutes mix these
+    results["hardware"] = hardware
     results["versions"] = package_versions()
     results["written"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     write_report(results, out)
