@@ -15,6 +15,7 @@ benchmarks/results/dmc100k/ too.
     .venv/bin/python benchmarks/dmc100k.py --tasks cartpole-swingup --seeds 1 --steps 4000 --eval-every 2000 \\
         --eval-episodes 2 --learning-starts 100 --out runs/dmc-smoke             # a smoke run
     .venv/bin/python benchmarks/dmc100k.py --seeds 5 --extend                # seeds 3 and 4 join the table
+    .venv/bin/python benchmarks/dmc100k.py --seeds 2 --only-seeds 1          # seed 1 alone, seed 0 left as it is
     .venv/bin/python benchmarks/dmc100k.py --table-only                      # the table of the runs so far
     .venv/bin/python benchmarks/dmc100k.py --cost                            # what one run costs here, extrapolated
     .venv/bin/python benchmarks/dmc100k.py --obs state --seeds 5 --out runs/dmc100k-state  # beside "SAC state"
@@ -129,8 +130,10 @@ def action_repeat(cfg: CompareConfig) -> int:
     return cfg.train.action_repeat or default_action_repeat(parse_env_id(cfg.train.env)[0])
 
 
-def run_all(compares: list[CompareConfig], sac: SACConfig, workers: int) -> list[str]:
-    """Train, resume or reuse every run of every task, at most `workers` at once, longest first; failures."""
+def run_all(compares: list[CompareConfig], sac: SACConfig, workers: int,
+            only_seeds: list[int] | None = None) -> list[str]:
+    """Train, resume or reuse every run of every task (of `only_seeds` alone if given), at most `workers` at once,
+    longest first; failures."""
     jobs = []
     with contextlib.ExitStack() as locks:
         for cfg in compares:
@@ -141,6 +144,8 @@ def run_all(compares: list[CompareConfig], sac: SACConfig, workers: int) -> list
             locks.enter_context(rundir.lock(out, "benchmarks/dmc100k.py"))
             check_compare_dir(out, pinned_settings(cfg, {"sac": sac}), cfg.extend)  # other settings: refused
             for (algo, seed), spec in run_specs(cfg, {"sac": sac}).items():
+                if only_seeds is not None and seed not in only_seeds:
+                    continue
                 jobs.append((cfg.train.steps / action_repeat(cfg), f"{Path(cfg.out).name} seed {seed}", spec))
         jobs.sort(key=lambda job: -job[0])  # most agent steps (updates) first: the two workers finish together
         print(f"dmc100k: {len(jobs)} runs, {workers} at a time", file=sys.stderr, flush=True)
@@ -471,6 +476,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
     parser.add_argument("--workers", type=int, default=2, help="runs at once (at most two on this project's machines)")
     parser.add_argument("--out", default="runs/dmc100k", help="one compare directory per task under this")
+    parser.add_argument("--only-seeds", type=int, nargs="+", default=None, metavar="SEED",
+                        help="train only these of the seeds 0 .. K-1 (a later seed alone); the others are left as "
+                             "they are, and the table counts the seeds that have finished")
     parser.add_argument("--extend", action="store_true",
                         help="more --seeds (or --steps) than OUT's compare.json records: keep its runs, add the new")
     parser.add_argument("--results", default=None,
@@ -500,14 +508,18 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         measure_cost(args, sac, args.tasks)
         return 0
+    if args.only_seeds and not all(0 <= seed < args.seeds for seed in args.only_seeds):
+        print(f"dmc100k: --only-seeds takes seeds 0 .. {args.seeds - 1} of --seeds {args.seeds}", file=sys.stderr)
+        return 2
     if args.workers > 2:
         print("dmc100k: --workers above 2 oversubscribes this project's 2-core machines", file=sys.stderr)
     out = Path(args.out)
     compares = [task_compare(task, args, out) for task in args.tasks]
     print(machine_line(args.torch_threads), file=sys.stderr)
-    workers = max(1, min(args.workers, args.seeds * len(compares)))
-    failures = [] if args.table_only else run_all(compares, sac, workers)
-    if not args.table_only:
+    runs_per_task = len(set(args.only_seeds)) if args.only_seeds else args.seeds
+    workers = max(1, min(args.workers, runs_per_task * len(compares)))
+    failures = [] if args.table_only else run_all(compares, sac, workers, args.only_seeds)
+    if not args.table_only and not args.only_seeds:  # the compare's report would train the seeds left out
         for cfg in compares:  # every run is finished now: the compare reuses them and writes its report
             if not any(f.startswith(f"{Path(cfg.out).name} ") for f in failures):
                 run_compare(cfg, {"sac": sac})

@@ -304,6 +304,29 @@ def test_benchmark_adds_seeds_to_a_task_only_with_extend(tmp_path, monkeypatch):
     assert saved["settings"]["seeds"] == 3 and saved["extended"][0]["from_seeds"] == 2
 
 
+def test_benchmark_trains_a_later_seed_alone_with_only_seeds(tmp_path, monkeypatch, capsys):
+    bench = load_benchmark()
+    started, compared = [], []
+    monkeypatch.setattr(bench, "probe_env", lambda cfg: None)
+    monkeypatch.setattr(bench, "run_local", lambda specs, *rest: started.append(sorted(specs)))
+    monkeypatch.setattr(bench, "run_compare", lambda cfg, *rest: compared.append(Path(cfg.out).name))
+    tasks = ["--tasks", "reacher-easy", "ball_in_cup-catch"]
+    assert bench.main(["--out", str(tmp_path), *tasks, "--seeds", "2", "--only-seeds", "1"]) == 0
+    assert started == [["ball_in_cup-catch seed 1", "reacher-easy seed 1"]]  # seed 0 neither trained nor reused
+    assert compared == []  # the compare's report would train seed 0
+    assert "| reacher-easy | 4 | - | 0/2 |" in (tmp_path / "table.md").read_text()
+    # Seed 0 later, then the whole: the pinned seeds are 2 throughout, so no --extend is asked for.
+    assert bench.main(["--out", str(tmp_path), *tasks, "--seeds", "2", "--only-seeds", "0"]) == 0
+    assert bench.main(["--out", str(tmp_path), *tasks, "--seeds", "2"]) == 0
+    assert started[1:] == [["ball_in_cup-catch seed 0", "reacher-easy seed 0"],
+                           ["ball_in_cup-catch seed 0", "ball_in_cup-catch seed 1", "reacher-easy seed 0",
+                            "reacher-easy seed 1"]]
+    assert compared == ["reacher-easy", "ball_in_cup-catch"]
+    assert bench.main(["--out", str(tmp_path), *tasks, "--seeds", "2", "--only-seeds", "2"]) == 2
+    assert "--only-seeds takes seeds 0 .. 1 of --seeds 2" in capsys.readouterr().err
+    assert len(started) == 3  # the bad seed trained nothing
+
+
 def test_benchmark_from_state_reports_the_iqm_of_five_seeds_and_keeps_the_pixel_table(tmp_path, monkeypatch):
     bench = load_benchmark()
     monkeypatch.setattr(bench, "RESULTS", tmp_path / "pixel-table")  # where the full pixel benchmark writes
