@@ -8,7 +8,8 @@ finished runs are reused, the others resume from their newest checkpoint. Then t
 standard deviation over seeds of the evaluation return at 100k, the compute each run took, and the
 published 100k scores (PUBLISHED) beside them, and a panel of curves per task; written to OUT/ (table.md,
 results.json, curves.png) and, for the full benchmark (six tasks, 100k steps, 10 episodes), to
-benchmarks/results/dmc100k/ too.
+benchmarks/results/dmc100k/ too. The table also keeps the tasks that earlier commands ran in OUT with the
+same settings, so tasks run one command at a time add up to one table.
 
     .venv/bin/python benchmarks/dmc100k.py                                   # dexsac's SAC defaults, 3 seeds
     .venv/bin/python benchmarks/dmc100k.py --encoder-filters 4 --out runs/dmc100k-f4
@@ -57,6 +58,7 @@ from dexsac.compare.runner import (  # noqa: E402
     run_compare,
     run_local,
     run_specs,
+    same_experiment,
 )
 from dexsac.config import TrainConfig  # noqa: E402
 from dexsac.envs.dmc import default_action_repeat, parse_env_id  # noqa: E402
@@ -192,6 +194,22 @@ def _mean_std(values: list[float]) -> tuple[float | None, float | None]:
     if len(values) == 1:  # one seed has no spread to report
         return values[0], None
     return statistics.fmean(values), statistics.pstdev(values)  # population std over seeds (numpy's default)
+
+
+def table_compares(compares: list[CompareConfig], args, sac: SACConfig) -> list[CompareConfig]:
+    """The tasks named, and the others OUT holds with the same settings (earlier commands'), in TASKS order."""
+    named = {Path(cfg.out).name for cfg in compares}
+    found = []
+    for task in TASKS:
+        pinned = Path(args.out) / task / "compare.json"
+        if task in named or not pinned.is_file():
+            continue
+        saved = rundir.read_json(pinned)
+        cfg = task_compare(task, args, Path(args.out))
+        cfg = replace(cfg, seeds=saved.get("settings", {}).get("seeds", cfg.seeds))
+        if same_experiment(saved, pinned_settings(cfg, {"sac": sac})):
+            found.append(cfg)
+    return sorted(compares + found, key=lambda cfg: TASKS.index(Path(cfg.out).name))
 
 
 def build_table(compares: list[CompareConfig], sac: SACConfig, workers: int) -> dict:
@@ -484,7 +502,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--results", default=None,
                         help="also write results.json and table.md here (default: benchmarks/results/dmc100k "
                              "for the full benchmark, else nowhere but OUT)")
-    parser.add_argument("--table-only", action="store_true", help="train nothing: the table of the runs in OUT")
+    parser.add_argument("--table-only", action="store_true",
+                        help="train nothing: the table of the runs in OUT (every task with these settings)")
     parser.add_argument("--cost", action="store_true", help="train nothing: time updates and env steps, extrapolate")
     parser.add_argument("--cost-presets", nargs="+",
                         default=["compact:4", "compact:8", "compact:16", "compact:32", "drq:32"],
@@ -528,7 +547,7 @@ def main(argv: list[str] | None = None) -> int:
     directories = [out]
     if args.results or full:
         directories.append(Path(args.results) if args.results else RESULTS)
-    write_table(build_table(compares, sac, workers), directories)
+    write_table(build_table(table_compares(compares, args, sac), sac, workers), directories)
     if failures:
         print(f"dmc100k: {len(failures)} runs failed; rerun the same command to retry them:\n  "
               + "\n  ".join(failures), file=sys.stderr)

@@ -327,6 +327,25 @@ def test_benchmark_trains_a_later_seed_alone_with_only_seeds(tmp_path, monkeypat
     assert len(started) == 3  # the bad seed trained nothing
 
 
+def test_benchmark_table_keeps_the_tasks_an_earlier_command_ran_with_the_same_settings(tmp_path, monkeypatch):
+    bench = load_benchmark()
+    monkeypatch.setattr(bench, "probe_env", lambda cfg: None)
+    monkeypatch.setattr(bench, "run_local", lambda specs, *rest: None)
+    monkeypatch.setattr(bench, "run_compare", lambda cfg, *rest: None)
+
+    def tasks_in_table(*flags):
+        assert bench.main(["--out", str(tmp_path), "--seeds", "2", *flags]) == 0
+        return [row["task"] for row in json.loads((tmp_path / "results.json").read_text())["tasks"]]
+
+    assert tasks_in_table("--tasks", "reacher-easy") == ["reacher-easy"]
+    assert tasks_in_table("--tasks", "ball_in_cup-catch", "cartpole-swingup") == [
+        "cartpole-swingup", "reacher-easy", "ball_in_cup-catch"]  # TASKS order, whatever the flags' order
+    # Other settings in the same OUT: the table is theirs alone, not a mix under one header.
+    assert tasks_in_table("--tasks", "cheetah-run", "--n-step", "1") == ["cheetah-run"]
+    assert tasks_in_table("--tasks", "reacher-easy", "--table-only") == [
+        "cartpole-swingup", "reacher-easy", "ball_in_cup-catch"]
+
+
 def test_benchmark_from_state_reports_the_iqm_of_five_seeds_and_keeps_the_pixel_table(tmp_path, monkeypatch):
     bench = load_benchmark()
     monkeypatch.setattr(bench, "RESULTS", tmp_path / "pixel-table")  # where the full pixel benchmark writes

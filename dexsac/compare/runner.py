@@ -145,10 +145,7 @@ def check_compare_dir(out: Path, pinned: dict, extend: bool = False) -> dict:
         return record
     saved = rundir.read_json(path)
     rundir.check_format(saved, path)
-    # A setting added since compare.json was written reads as its default, as config.json's do.
-    now = _flat(pinned)
-    before = _flat(_defaults(list(pinned.get("algo_configs", {})))) | _flat(saved)
-    diffs = [n for n in list(now) + [n for n in before if n not in now] if before.get(n) != now.get(n)]
+    before, now, diffs = _differences(saved, pinned)
     moved = [n for n in diffs if n in HARDWARE]
     diffs = [n for n in diffs if n not in HARDWARE]
     growing = bool(diffs) and all(n in ("steps", "seeds") and now[n] > before[n] for n in diffs)
@@ -169,6 +166,19 @@ def check_compare_dir(out: Path, pinned: dict, extend: bool = False) -> dict:
         saved |= pinned
         rundir.write_json(path, saved)
     return saved
+
+
+def same_experiment(saved: dict, pinned: dict) -> bool:
+    """Whether compare.json's content `saved` records the settings `pinned` (device and threads aside)."""
+    return all(name in HARDWARE for name in _differences(saved, pinned)[2])
+
+
+def _differences(saved: dict, pinned: dict) -> tuple[dict, dict, list[str]]:
+    """compare.json's settings, the settings asked for now, and the names of those that differ."""
+    # A setting added since compare.json was written reads as its default, as config.json's do.
+    now = _flat(pinned)
+    before = _flat(_defaults(list(pinned.get("algo_configs", {})))) | _flat(saved)
+    return before, now, [n for n in list(now) + [n for n in before if n not in now] if before.get(n) != now.get(n)]
 
 
 def _defaults(algos: list[str]) -> dict:
