@@ -262,6 +262,11 @@ def _dexsac_score(task: dict) -> str:
     return cell
 
 
+def _count(n: float, noun: str) -> str:
+    """'1 update', '2 updates': the table's header reads as prose."""
+    return f"{n:g} {noun}{'' if n == 1 else 's'}"
+
+
 def table_markdown(results: dict) -> str:
     s, sac = results["settings"], results["sac_config"]
     at = f"{s['steps'] // 1000}k" if s["steps"] % 1000 == 0 else str(s["steps"])
@@ -275,12 +280,13 @@ def table_markdown(results: dict) -> str:
         "",
         f"dexsac SAC from {seen}, batch {sac['batch_size']}, "
         f"{'CrossQ critics' if sac['crossq'] else 'target critics'}, lr {sac['lr']:g}, initial temperature "
-        f"{sac['init_alpha']:g}, {sac['learning_starts']} random agent steps first, {sac['updates_per_step']:g} "
-        f"update per agent step, {sac['n_step']}-step returns{shift}. "
+        f"{sac['init_alpha']:g}, {sac['learning_starts']} random agent steps first, "
+        f"{_count(sac['updates_per_step'], 'update')} per agent step, {sac['n_step']}-step returns{shift}. "
         f"Return: {s['eval_episodes']} deterministic evaluation episodes at {s['steps']} env steps (frames), "
         f"mean ± std over seeds (population std; one seed: its return; from {IQM_SEEDS} seeds also the IQM and "
         f"its 95% bootstrap interval over seeds). Compute: minutes per run on this machine "
-        f"({s['torch_threads']} torch thread(s), {s['workers']} run(s) at a time), training / with evaluations.",
+        f"({_count(s['torch_threads'], 'torch thread')}, {_count(s['workers'], 'run')} at a time), "
+        "training / with evaluations.",
         "",
         "| task | action repeat | dexsac SAC | seeds | DrQ | CURL | SAC state | >= DrQ | > CURL | minutes per run |",
         "|---|---|---|---|---|---|---|---|---|---|",
@@ -392,7 +398,8 @@ def measure_cost(args, sac: SACConfig, tasks: list[str]) -> None:
         return agent, buffer
 
     print(machine_line())
-    print(f"update cost at {size}x{size}x{3 * stack}, batch {sac.batch_size}, {args.torch_threads} torch thread(s); "
+    print(f"update cost at {size}x{size}x{3 * stack}, batch {sac.batch_size}, "
+          f"{_count(args.torch_threads, 'torch thread')}; "
           f"{args.cost_updates} updates per preset in {args.cost_rounds} interleaved rounds, after 5 warm-up updates")
     timed = {p: agent_for(*p, 6) for p in presets}
     for agent, buffer in timed.values():

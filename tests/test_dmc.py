@@ -277,6 +277,9 @@ def test_benchmark_table_counts_the_goals_from_each_runs_metrics(tmp_path):
     assert "At or above DrQ on 1 of 2 finished tasks (goal: 4 of 6); above CURL on 2 of 2 (goal: 6 of 6)." in text
     # The settings that decide the score, as the benchmark's pixels-alone defaults resolve them.
     assert "encoder compact with 16 filters" in text and "target critics, lr 0.001, initial temperature 0.1," in text
+    assert "1 update per agent step" in text and "(3 torch threads, 2 runs at a time)" in text
+    twice = {**results, "sac_config": {**results["sac_config"], "updates_per_step": 2}}
+    assert "2 updates per agent step" in bench.table_markdown(twice)
     bench.write_table(results, [tmp_path / "table"])
     assert (tmp_path / "table" / "table.md").read_text() == text
     png = (tmp_path / "table" / "curves.png").read_bytes()
