@@ -334,7 +334,7 @@ def plot_table(results: dict, axes) -> None:
         # The mean where every seed with a curve has reached the step: fewer seeds would make it jump.
         common = [s for s in steps if all(curve[-1][0] >= s for curve in curves)]
         means = [statistics.fmean(dict(curve).get(s, math.nan) for curve in curves) for s in common]
-        seeds = f"mean of {len(curves)} seed{'s' * (len(curves) != 1)}"
+        seeds = f"mean of {_count(len(curves), 'seed')}"
         label = f"dexsac SAC ({seeds})" if curves else "dexsac SAC: no evaluation yet"
         ax.plot(common, means, color="tab:blue", linewidth=2.2, marker="o", label=label)
         for name, colour in (("DrQ", "tab:green"), ("CURL", "tab:orange")):
