@@ -49,7 +49,15 @@ from dexsac import rundir  # noqa: E402
 from dexsac.allocator import keep_freed_memory  # noqa: E402
 from dexsac.agents.sac import SACConfig  # noqa: E402
 from dexsac.cli import _add_fields  # noqa: E402 - the SAC flags exactly as `dexsac train` spells them
-from dexsac.compare.report import hardware_changes, iqm, iqm_interval, read_curve, run_name, save_png  # noqa: E402
+from dexsac.compare.report import (  # noqa: E402
+    count,
+    hardware_changes,
+    iqm,
+    iqm_interval,
+    read_curve,
+    run_name,
+    save_png,
+)
 from dexsac.compare.runner import (  # noqa: E402
     CompareConfig,
     check_compare_dir,
@@ -262,11 +270,6 @@ def _dexsac_score(task: dict) -> str:
     return cell
 
 
-def _count(n: float, noun: str) -> str:
-    """'1 update', '2 updates': the table's header reads as prose."""
-    return f"{n:g} {noun}{'' if n == 1 else 's'}"
-
-
 def table_markdown(results: dict) -> str:
     s, sac = results["settings"], results["sac_config"]
     at = f"{s['steps'] // 1000}k" if s["steps"] % 1000 == 0 else str(s["steps"])
@@ -281,11 +284,11 @@ def table_markdown(results: dict) -> str:
         f"dexsac SAC from {seen}, batch {sac['batch_size']}, "
         f"{'CrossQ critics' if sac['crossq'] else 'target critics'}, lr {sac['lr']:g}, initial temperature "
         f"{sac['init_alpha']:g}, {sac['learning_starts']} random agent steps first, "
-        f"{_count(sac['updates_per_step'], 'update')} per agent step, {sac['n_step']}-step returns{shift}. "
+        f"{count(sac['updates_per_step'], 'update')} per agent step, {sac['n_step']}-step returns{shift}. "
         f"Return: {s['eval_episodes']} deterministic evaluation episodes at {s['steps']} env steps (frames), "
         f"mean ± std over seeds (population std; one seed: its return; from {IQM_SEEDS} seeds also the IQM and "
         f"its 95% bootstrap interval over seeds). Compute: minutes per run on this machine "
-        f"({_count(s['torch_threads'], 'torch thread')}, {_count(s['workers'], 'run')} at a time), "
+        f"({count(s['torch_threads'], 'torch thread')}, {count(s['workers'], 'run')} at a time), "
         "training / with evaluations.",
         "",
         "| task | action repeat | dexsac SAC | seeds | DrQ | CURL | SAC state | >= DrQ | > CURL | minutes per run |",
@@ -334,7 +337,7 @@ def plot_table(results: dict, axes) -> None:
         # The mean where every seed with a curve has reached the step: fewer seeds would make it jump.
         common = [s for s in steps if all(curve[-1][0] >= s for curve in curves)]
         means = [statistics.fmean(dict(curve).get(s, math.nan) for curve in curves) for s in common]
-        seeds = f"mean of {_count(len(curves), 'seed')}"
+        seeds = f"mean of {count(len(curves), 'seed')}"
         label = f"dexsac SAC ({seeds})" if curves else "dexsac SAC: no evaluation yet"
         ax.plot(common, means, color="tab:blue", linewidth=2.2, marker="o", label=label)
         for name, colour in (("DrQ", "tab:green"), ("CURL", "tab:orange")):
@@ -399,7 +402,7 @@ def measure_cost(args, sac: SACConfig, tasks: list[str]) -> None:
 
     print(machine_line())
     print(f"update cost at {size}x{size}x{3 * stack}, batch {sac.batch_size}, "
-          f"{_count(args.torch_threads, 'torch thread')}; "
+          f"{count(args.torch_threads, 'torch thread')}; "
           f"{args.cost_updates} updates per preset in {args.cost_rounds} interleaved rounds, after 5 warm-up updates")
     timed = {p: agent_for(*p, 6) for p in presets}
     for agent, buffer in timed.values():

@@ -162,6 +162,7 @@ def test_summary_medians_spread_and_ratio_of_median_robot_hours_and_wall_clock()
     assert "| sac | state | 3 | 3/3 | 2,000 (1,000 - 3,000)<br>IQM 2,000 [" in text
     assert "| ppo | state | 3 | 2/3 | 4,000 (3,000 - not solved)<br>IQM 3,667 [" in text
     assert "ppo: 1 of 3 seeds not solved within 4,000 steps" in text
+    assert "on 1 torch thread per run." in text
     assert "SAC/PPO ratio of median robot hours: 0.5 (SAC solves in less robot time); of median wall-clock minutes: 0.5 (SAC solves in less wall-clock)" in text
 
 

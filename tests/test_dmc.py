@@ -264,6 +264,7 @@ def test_benchmark_table_counts_the_goals_from_each_runs_metrics(tmp_path):
     results = bench.build_table(compares, SACConfig().resolved(bench.pixels_alone(84, 3)), workers=2)
     rows = {t["task"]: t for t in results["tasks"]}
     assert "(3 threads)" in results["machine"]  # the runs' torch threads, not this process's
+    assert "(1 thread)," in bench.machine_line(1)
     cartpole = rows["cartpole-swingup"]
     assert cartpole["mean"] == pytest.approx(790) and cartpole["std"] == pytest.approx(10)
     assert cartpole["train_minutes"] == pytest.approx(2) and cartpole["total_minutes"] == pytest.approx(3)

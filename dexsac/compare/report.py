@@ -31,6 +31,11 @@ CLOCKS = ("steps", "robot_hours", "wall_minutes")
 BOOTSTRAP_SAMPLES = 2000
 
 
+def count(n: float, noun: str) -> str:
+    """'1 seed', '2 seeds': a count that reads as prose."""
+    return f"{n:g} {noun}{'' if n == 1 else 's'}"
+
+
 def run_name(algo: str, seed: int) -> str:
     return f"{algo}-seed{seed}"
 
@@ -303,7 +308,7 @@ def summary_markdown(results: dict) -> str:
         "",
         "Robot hours are env steps x dt: what the hardware would spend acting (resets excluded). Wall-clock is"
         " the compute spent training here (env steps and updates; evaluation excluded), so it depends on this"
-        f" machine and on {s['torch_threads']} torch thread(s) per run.",
+        f" machine and on {count(s['torch_threads'], 'torch thread')} per run.",
     ]
     if results.get("hardware"):
         lines[-1] += (f" The runs were continued with another device or thread count"
@@ -387,7 +392,7 @@ def plot_curves(results: dict, axes) -> None:
             mid, low, high = iqm_curve(runs, metric, x_of, grid)
             running = sum(bool(r.get("running")) for r in runs)
             # A running seed leaves the IQM after its last evaluation: past it, fewer seeds make it.
-            of = f"{len(runs)} seed{'s' * (len(runs) != 1)}" + (f", {running} still running" if running else "")
+            of = count(len(runs), "seed") + (f", {running} still running" if running else "")
             ax.plot(grid, mid, color=colour, linewidth=2.2, label=f"{algo} (IQM of {of})")
             ax.fill_between(grid, low, high, color=colour, alpha=0.2, linewidth=0)
     for ax, xlabel in zip(axes, ("robot hours (env steps x dt)", "wall-clock minutes (training compute)")):

@@ -34,6 +34,7 @@ from dexsac import allocator, rundir
 from dexsac.agents import ALGORITHMS
 from dexsac.compare.report import (
     build_results,
+    count,
     criterion,
     read_curve,
     run_name,
@@ -298,8 +299,8 @@ def _failure(exc: BaseException) -> dict:
 
 def _execute(cfg: CompareConfig, specs: dict, workers: int, report) -> dict:
     """Run every spec on local workers; report(key, outcome) as each finishes. Returns key -> outcome."""
-    print(f"compare: {len(specs)} runs in {Path(cfg.out) / 'runs'}, {workers} worker(s) of "
-          f"{cfg.train.torch_threads} torch thread(s)", file=sys.stderr)
+    print(f"compare: {len(specs)} runs in {Path(cfg.out) / 'runs'}, {count(workers, 'worker')} of "
+          f"{count(cfg.train.torch_threads, 'torch thread')}", file=sys.stderr)
     return run_local(specs, workers, cfg.train.torch_threads, report)
 
 
@@ -350,7 +351,7 @@ def _interrupt(signum, frame):
 
 
 def _announce_stop(runs: int) -> None:
-    print(f"compare: stopping; {runs} run(s) in progress end with a checkpoint (Ctrl-C again: at once)",
+    print(f"compare: stopping; {count(runs, 'run')} in progress end with a checkpoint (Ctrl-C again: at once)",
           file=sys.stderr)
 
 
