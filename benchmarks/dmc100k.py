@@ -158,7 +158,7 @@ def run_all(compares: list[CompareConfig], sac: SACConfig, workers: int,
                     continue
                 jobs.append((cfg.train.steps / action_repeat(cfg), f"{Path(cfg.out).name} seed {seed}", spec))
         jobs.sort(key=lambda job: -job[0])  # most agent steps (updates) first: the two workers finish together
-        print(f"dmc100k: {len(jobs)} runs, {workers} at a time", file=sys.stderr, flush=True)
+        print(f"dmc100k: {count(len(jobs), 'run')}, {workers} at a time", file=sys.stderr, flush=True)
         failures = []
 
         def report(name: str, outcome: dict) -> None:
@@ -476,7 +476,7 @@ def measure_cost(args, sac: SACConfig, tasks: list[str]) -> None:
             cells.append(f"{minutes:.0f}")
         print(f"| {task} | {agent_steps} | {updates:.0f} | " + " | ".join(cells) + " |")
     print("| all six, one seed | | | " + " | ".join(f"{totals[p]:.0f}" for p in presets) + " |")
-    print(f"\n{args.seeds} seeds, two runs at a time: about {args.seeds} x the last row / 2: "
+    print(f"\n{count(args.seeds, 'seed')}, two runs at a time: about {args.seeds} x the last row / 2: "
           + ", ".join(f"{e} {f}: {totals[(e, f)] * args.seeds / 2 / 60:.1f} h" for e, f in presets))
 
 
@@ -559,7 +559,7 @@ def main(argv: list[str] | None = None) -> int:
         directories.append(Path(args.results) if args.results else RESULTS)
     write_table(build_table(table_compares(compares, args, sac), sac, workers), directories)
     if failures:
-        print(f"dmc100k: {len(failures)} runs failed; rerun the same command to retry them:\n  "
+        print(f"dmc100k: {count(len(failures), 'run')} failed; rerun the same command to retry them:\n  "
               + "\n  ".join(failures), file=sys.stderr)
         return 1
     return 0

@@ -329,6 +329,8 @@ def test_benchmark_trains_a_later_seed_alone_with_only_seeds(tmp_path, monkeypat
     assert bench.main(["--out", str(tmp_path), *tasks, "--seeds", "2", "--only-seeds", "2"]) == 2
     assert "--only-seeds takes seeds 0 .. 1 of --seeds 2" in capsys.readouterr().err
     assert len(started) == 3  # the bad seed trained nothing
+    assert bench.main(["--out", str(tmp_path), "--tasks", "reacher-easy", "--seeds", "2", "--only-seeds", "1"]) == 0
+    assert "dmc100k: 1 run, 1 at a time" in capsys.readouterr().err
 
 
 def test_benchmark_table_keeps_the_tasks_an_earlier_command_ran_with_the_same_settings(tmp_path, monkeypatch):

@@ -299,7 +299,7 @@ def _failure(exc: BaseException) -> dict:
 
 def _execute(cfg: CompareConfig, specs: dict, workers: int, report) -> dict:
     """Run every spec on local workers; report(key, outcome) as each finishes. Returns key -> outcome."""
-    print(f"compare: {len(specs)} runs in {Path(cfg.out) / 'runs'}, {count(workers, 'worker')} of "
+    print(f"compare: {count(len(specs), 'run')} in {Path(cfg.out) / 'runs'}, {count(workers, 'worker')} of "
           f"{count(cfg.train.torch_threads, 'torch thread')}", file=sys.stderr)
     return run_local(specs, workers, cfg.train.torch_threads, report)
 
