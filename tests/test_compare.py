@@ -421,9 +421,10 @@ def ray_cluster():
     ray.shutdown()
 
 
-def test_ray_backend_runs_the_same_run_function(tmp_path, ray_cluster):
+def test_ray_backend_runs_the_same_run_function(tmp_path, ray_cluster, capsys):
     cfg = tiny_config(tmp_path / "cmp", algos=("sac",), steps=200, backend="ray")
     run_compare(cfg, {"sac": SACConfig(**TINY_SAC)})
+    assert "compare: 1 run on Ray (1 CPU each)" in capsys.readouterr().err
     results = json.loads((tmp_path / "cmp" / "results.json").read_text())
     assert results["execution"]["backend"] == "ray" and results["execution"]["runs"] == {"sac-seed0": "trained"}
     assert results["runs"][0]["steps_to_solve"] == 200

@@ -384,7 +384,7 @@ def _execute_ray(cfg: CompareConfig, specs: dict, report) -> dict:
     if started:
         ray.init(address=cfg.ray_address) if cfg.ray_address else ray.init(include_dashboard=False)
     threads = cfg.train.torch_threads
-    print(f"compare: {len(specs)} runs on Ray ({threads} CPU(s) each), in {Path(cfg.out) / 'runs'}; "
+    print(f"compare: {count(len(specs), 'run')} on Ray ({count(threads, 'CPU')} each), in {Path(cfg.out) / 'runs'}; "
           "a cluster's nodes must share that directory", file=sys.stderr)
     remote = ray.remote(num_cpus=threads)(run_one)
     limit = cfg.workers or len(specs)
